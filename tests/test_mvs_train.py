@@ -97,3 +97,34 @@ def test_cli_usage_errors(tmp_path):
     res = subprocess.run([sys.executable, "-m", "satpipe.cli", "train", str(bad), "--out", str(tmp_path / "r")],
                          capture_output=True, text=True)
     assert res.returncode == 2 and "multiples of 4" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_init_weights_starts_from_a_weights_file(scenes, tmp_path):
+    import dataclasses
+
+    start = TSSatMVSNet(ModelConfig(**TINY_MODEL))
+    for p in start.parameters():  # a start no random initialisation would give
+        torch.nn.init.constant_(p, 0.01)
+    path = save_weights(start, tmp_path / "start.pt", {"iterations": 7})
+    captured = {}
+
+    def first_log(rec):
+        captured.setdefault("loss", rec["loss"])
+
+    from satpipe.mvs.train import train
+
+    config = dataclasses.replace(_config(scenes, 1), init_weights=str(path), keep_every=0)
+    (tmp_path / "a").mkdir()
+    train(config, tmp_path / "a", on_log=first_log)
+    again = {}
+    train(config, tmp_path / "b", on_log=lambda rec: again.setdefault("loss", rec["loss"]))
+    fresh = {}
+    train(dataclasses.replace(config, init_weights=""), tmp_path / "c",
+          on_log=lambda rec: fresh.setdefault("loss", rec["loss"]))
+    assert captured["loss"] == pytest.approx(again["loss"], rel=1e-6)
+    assert captured["loss"] != pytest.approx(fresh["loss"], rel=1e-3)
+    other = save_weights(TSSatMVSNet(ModelConfig(**{**TINY_MODEL, "reg_base": 32})), tmp_path / "other.pt")
+    with pytest.raises(InputError, match="another architecture"):
+        train(dataclasses.replace(config, init_weights=str(other)), tmp_path / "d")
+    with pytest.raises(ConfigError, match="no such weights file"):
+        dataclasses.replace(config, init_weights=str(tmp_path / "missing.pt")).validate()

@@ -30,7 +30,7 @@ from satpipe.io.atomic import atomic_path
 from satpipe.mvs.data import CropDataset, DataConfig, build_groups, collate
 from satpipe.mvs.losses import total_loss
 from satpipe.mvs.model import ModelConfig, TSSatMVSNet
-from satpipe.mvs.weights_file import save_weights
+from satpipe.mvs.weights_file import load_weights, save_weights
 
 log = logging.getLogger(__name__)
 
@@ -64,12 +64,15 @@ class TrainConfig:
     keep_every: int = 0  # also keep weights files checkpoints/weights_<iteration>.pt (0: never)
     log_every: int = 10
     max_val_batches: int = 0  # 0: the whole validation set
+    init_weights: str = ""  # a weights file to start from (fine-tuning); "": random initialisation
 
     def validate(self) -> None:
         if self.iterations < 1 or self.batch < 1 or self.checkpoint_every < 1 or self.log_every < 1:
             raise ConfigError("iterations, batch, checkpoint_every and log_every must be >= 1")
         if self.keep_every < 0:
             raise ConfigError("keep_every must be >= 0")
+        if self.init_weights and not Path(self.init_weights).is_file():
+            raise ConfigError(f"init_weights: no such weights file: {self.init_weights}")
         self.data.validate()
         self.model.validate()
         self.optim.validate()
@@ -133,6 +136,18 @@ def evaluate(model: TSSatMVSNet, loader, device: torch.device, max_batches: int 
     model.train()
     return height_metrics(np.concatenate(errs) if errs else np.zeros(0),
                           np.concatenate(gsds) if gsds else np.zeros(0))
+
+
+def start_from(model: TSSatMVSNet, path: str | os.PathLike, device: torch.device) -> None:
+    """Load a weights file's parameters into `model` (same architecture) before training starts.
+
+    The optimizer, schedule and iteration count start afresh: this is fine-tuning, not resume.
+    """
+    source, info = load_weights(path, device=device)
+    if source.architecture_hash() != model.architecture_hash():
+        raise InputError("init_weights: weights of another architecture than this config's model", path)
+    model.load_state_dict(source.state_dict())
+    log.info("starting from the weights in %s (%s iterations)", path, info.get("iterations", "?"))
 
 
 def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
@@ -222,6 +237,8 @@ def train(config: TrainConfig, rundir: str | os.PathLike, *, resume: bool = Fals
     iteration = 0
     best = math.inf
     wall_before = 0.0
+    if config.init_weights and not resume:
+        start_from(model, config.init_weights, device)
     if resume:
         last = ckpt_dir / "last.pt"
         if not last.exists():

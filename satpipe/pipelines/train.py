@@ -30,7 +30,10 @@ def _absolute_paths(config, base: Path):
     def fix(paths):
         return [str((base / p).resolve()) if not Path(p).is_absolute() else p for p in paths]
 
-    return dataclasses.replace(config, data=dataclasses.replace(
+    init = config.init_weights
+    if init and not Path(init).is_absolute():
+        init = str((base / init).resolve())
+    return dataclasses.replace(config, init_weights=init, data=dataclasses.replace(
         data, whu_tlc=fix(data.whu_tlc), scenes=fix(data.scenes), val_scenes=fix(data.val_scenes)))
 
 
