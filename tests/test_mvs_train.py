@@ -128,3 +128,11 @@ def test_init_weights_starts_from_a_weights_file(scenes, tmp_path):
         train(dataclasses.replace(config, init_weights=str(other)), tmp_path / "d")
     with pytest.raises(ConfigError, match="no such weights file"):
         dataclasses.replace(config, init_weights=str(tmp_path / "missing.pt")).validate()
+
+
+def test_learning_rate_schedule():
+    assert [OptimConfig(halve_every=3).factor(i) for i in range(7)] == [1, 1, 1, 0.5, 0.5, 0.5, 0.25]
+    warm = OptimConfig(halve_every=4, warmup=2)
+    assert [warm.factor(i) for i in range(5)] == [0.5, 1, 1, 1, 0.5]
+    with pytest.raises(ConfigError):
+        OptimConfig(warmup=-1).validate()

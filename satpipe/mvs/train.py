@@ -39,13 +39,20 @@ log = logging.getLogger(__name__)
 class OptimConfig:
     lr: float = 1e-3
     halve_every: int = 4000  # iterations between learning-rate halvings
+    warmup: int = 0  # iterations of linear learning-rate warm-up (RMSprop's first steps are large)
     alpha: float = 0.9  # RMSprop smoothing
     weight_decay: float = 0.0
     grad_clip: float = 10.0  # max gradient norm (0: off)
 
     def validate(self) -> None:
-        if self.lr <= 0 or self.halve_every < 1 or not 0 < self.alpha < 1 or self.grad_clip < 0:
-            raise ConfigError("optim: lr > 0, halve_every >= 1, 0 < alpha < 1 and grad_clip >= 0 are required")
+        if self.lr <= 0 or self.halve_every < 1 or not 0 < self.alpha < 1 or self.grad_clip < 0 or self.warmup < 0:
+            raise ConfigError("optim: lr > 0, halve_every >= 1, 0 < alpha < 1, grad_clip >= 0 and warmup >= 0 "
+                              "are required")
+
+    def factor(self, iteration: int) -> float:
+        """The learning rate at `iteration` as a multiple of lr: warm-up, then halved every halve_every."""
+        ramp = min(1.0, (iteration + 1) / self.warmup) if self.warmup else 1.0
+        return ramp * 0.5 ** (iteration // self.halve_every)
 
 
 @dataclass
@@ -233,7 +240,7 @@ def train(config: TrainConfig, rundir: str | os.PathLike, *, resume: bool = Fals
     model = TSSatMVSNet(config.model).to(device)
     optimizer = torch.optim.RMSprop(model.parameters(), lr=config.optim.lr, alpha=config.optim.alpha,
                                     weight_decay=config.optim.weight_decay)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.optim.halve_every, gamma=0.5)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, config.optim.factor)
     iteration = 0
     best = math.inf
     wall_before = 0.0
