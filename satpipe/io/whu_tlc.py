@@ -1,7 +1,7 @@
 """The WHU-TLC `open_dataset_rpc` layout (as read by SatMVS): reader and writer.
 
     <root>/<split>/image/<k>/<name>.png    k = 0, 1, 2 (one folder per view)
-    <root>/<split>/rpc/<k>/<name>.rpc      170 lines `KEY: value [unit]`
+    <root>/<split>/rpc/<k>/<name>.rpc      170 lines `KEY: value` (a unit after the value is read too)
     <root>/<split>/height/<k>/<name>.pfm   float32 heights in metres, rows stored bottom-up
 
 The `.rpc` text holds the 10 offsets/scales (LINE_OFF, SAMP_OFF, LAT_OFF, LONG_OFF,
@@ -11,7 +11,10 @@ inverse ones (LAT_NUM, LAT_DEN, LONG_NUM, LONG_DEN). The inverse polynomials tak
 normalised line in the monomial slot of longitude and the sample in that of latitude;
 satpipe's RPC dict puts the sample in the longitude slot, so the inverse terms are permuted
 at this edge. HEIGHT_OFF +- HEIGHT_SCALE is the height range SatMVS searches. Values are
-written with 17 significant digits, so a round trip is exact.
+written with 17 significant digits, so a round trip is exact, and without units: GDAL takes
+an `<image>.rpc` beside an image as that image's RPC (before its GeoTIFF tags) and passes
+each value on as written, so "383.5 pixels" would reach rasterio users such as rpcm (S2P's
+RPC reader), which cannot parse it.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ def rpc_text(rpc) -> str:
     """An RPCModel with inverse polynomials -> the 170-line WHU-TLC `.rpc` text."""
     if rpc.inverse is None:
         raise InputError("a WHU-TLC .rpc needs inverse polynomials (fit them with with_inverse=True)")
-    lines = [f"{key}: {float(getattr(rpc, attr))!r} {unit}" for key, attr, unit in _SCALARS]
+    lines = [f"{key}: {float(getattr(rpc, attr))!r}" for key, attr, _ in _SCALARS]
     for key, attr in _FORWARD:
         lines += [f"{key}_{i + 1}: {float(v)!r}" for i, v in enumerate(getattr(rpc, attr))]
     for key, attr in _INVERSE:

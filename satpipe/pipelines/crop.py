@@ -323,13 +323,18 @@ def dem_height_range(dem: str | Path, ring, margin: float, block_rows: int = 512
 
 # ------------------------------------------------------------------- writing
 def rpc_text(rpc: RPCModel) -> str:
-    """The RPC as 90-value `KEY: value unit` text (the WHU-TLC / IKONOS `.rpc` layout)."""
-    scalars = [("LINE_OFF", rpc.row_offset, "pixels"), ("SAMP_OFF", rpc.col_offset, "pixels"),
-               ("LAT_OFF", rpc.lat_offset, "degrees"), ("LONG_OFF", rpc.lon_offset, "degrees"),
-               ("HEIGHT_OFF", rpc.alt_offset, "meters"), ("LINE_SCALE", rpc.row_scale, "pixels"),
-               ("SAMP_SCALE", rpc.col_scale, "pixels"), ("LAT_SCALE", rpc.lat_scale, "degrees"),
-               ("LONG_SCALE", rpc.lon_scale, "degrees"), ("HEIGHT_SCALE", rpc.alt_scale, "meters")]
-    lines = [f"{key}: {value!r} {unit}" for key, value, unit in scalars]
+    """The RPC as 90-value `KEY: value` text (the WHU-TLC `.rpc` / GDAL `_RPC.TXT` layout).
+
+    No units after the values: GDAL reads `images/<id>.rpc` as the RPC of `images/<id>.tif`
+    (before its tags) and passes the values on as written, and rpcm (S2P) cannot parse
+    "383.5 pixels".
+    """
+    scalars = [("LINE_OFF", rpc.row_offset), ("SAMP_OFF", rpc.col_offset),
+               ("LAT_OFF", rpc.lat_offset), ("LONG_OFF", rpc.lon_offset),
+               ("HEIGHT_OFF", rpc.alt_offset), ("LINE_SCALE", rpc.row_scale),
+               ("SAMP_SCALE", rpc.col_scale), ("LAT_SCALE", rpc.lat_scale),
+               ("LONG_SCALE", rpc.lon_scale), ("HEIGHT_SCALE", rpc.alt_scale)]
+    lines = [f"{key}: {float(value)!r}" for key, value in scalars]
     for key, coeffs in (("LINE_NUM_COEFF", rpc.row_num), ("LINE_DEN_COEFF", rpc.row_den),
                         ("SAMP_NUM_COEFF", rpc.col_num), ("SAMP_DEN_COEFF", rpc.col_den)):
         lines += [f"{key}_{i}: {float(c)!r}" for i, c in enumerate(coeffs, start=1)]

@@ -2,7 +2,8 @@
 
     DIR/scene.json              satpipe.io.scene schema (written last)
     DIR/images/<id>.tif         uint16, RPC in the tags, no geotransform
-    DIR/images/<id>.rpc         the same RPC as 170-line text (with inverse polynomials)
+    DIR/images/<id>.rpc         the same RPC as 170-line `KEY: value` text (with inverse
+                                polynomials, no units: GDAL reads it as the image's RPC)
     DIR/gt/dsm.tif              float32 terrain over the AOI (UTM/UPS, ellipsoidal, NaN nodata)
     DIR/gt/heights/<id>.tif     float32 height seen by each pixel of the view (NaN nodata)
     DIR/config.toml             the resolved SceneConfig
