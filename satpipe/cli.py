@@ -222,8 +222,8 @@ def fuse_dsm_cmd(scene, outdir, heights_dir, resolution, crs, aggregate, fill_ho
 @click.option("--mask", type=click.Path(dir_okay=False), default=None,
               help="Raster: evaluate only where it is non-zero.")
 @click.option("--thresholds", default=None, metavar="T1,T2,...", help="Error thresholds in metres (default 1,2.5,7.5).")
-@click.option("--grid", type=click.Choice(["gt", "truth", "estimate"]), default=None,
-              help="Compare on the truth's grid (gt, default) or on each estimate's grid.")
+@click.option("--grid", type=click.Choice(["truth", "estimate"]), default=None,
+              help="Compare on the truth's grid (truth, default) or on each estimate's grid.")
 @click.option("--names", default=None, metavar="A,B,...", help="Names of the DSMs in the table.")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing result.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
@@ -243,7 +243,7 @@ def evaluate_cmd(dsms, truth, outdir, align, max_shift, mask, thresholds, grid, 
         levels = None if thresholds is None else [float(t) for t in thresholds.split(",") if t.strip()]
     except ValueError:
         raise ConfigError(f"--thresholds must be numbers separated by commas, got {thresholds!r}") from None
-    overrides = dict(thresholds=levels, grid={"gt": "truth"}.get(grid, grid), align=align, max_shift=max_shift,
+    overrides = dict(thresholds=levels, grid=grid, align=align, max_shift=max_shift,
                      overwrite=overwrite)
     config = load_config(EvaluateConfig, config_file, overrides)
     inputs = EvaluateInputs(estimates=list(dsms), truth=truth, mask=mask,

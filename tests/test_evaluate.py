@@ -189,6 +189,20 @@ def test_estimate_grid_and_different_extent(tmp_path):
     assert on_est["n_cells"] == 19 * 9 and on_est["completeness"] == pytest.approx(100.0)
 
 
+def test_cli_grid_option_picks_the_evaluation_grid(tmp_path, satpipe_cli):
+    # the estimate covers the left half of the truth: completeness 50 % on the truth's grid, 100 % on its own
+    truth = write_dsm(tmp_path / "truth.tif", np.full((8, 8), 100.0))
+    est = write_dsm(tmp_path / "est.tif", np.full((8, 4), 101.0))
+    for grid, completeness in (("truth", 50.0), ("estimate", 100.0)):
+        out = tmp_path / grid
+        proc = satpipe_cli("evaluate", est, truth, "--out", out, "--grid", grid)
+        assert proc.returncode == 0, proc.stderr
+        saved = json.loads((out / "metrics.json").read_text())
+        assert saved["grid"] == grid and saved["completeness"] == pytest.approx(completeness)
+    refused = satpipe_cli("evaluate", est, truth, "--out", tmp_path / "gt", "--grid", "gt")
+    assert refused.returncode == 2 and "truth" in refused.stderr
+
+
 def test_several_dsms_make_one_row_each(tmp_path, satpipe_cli):
     truth = write_dsm(tmp_path / "truth.tif", np.full((8, 8), 100.0))
     a = write_dsm(tmp_path / "a.tif", np.full((8, 8), 101.0))
