@@ -1,12 +1,12 @@
-"""Checks of the peers benchmark's own helpers on small synthetic inputs (no peer needed).
-
-    .venv/bin/python -m pytest -q bench/peers/test_peers_helpers.py
-"""
+"""bench/peers helpers (completeness, agreement, process-tree measurement, peer configs) on small
+synthetic inputs; none of the peers needs to be installed."""
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pyproj
@@ -14,13 +14,24 @@ import pytest
 import rasterio
 from affine import Affine
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from satpipe.io.raster import write_raster
 
-from compare import agreement, polygon_area, roi_completeness  # noqa: E402
-from measure import run_measured  # noqa: E402
-from peer_configs import cars_config, constant_dem, s2p_config  # noqa: E402
+PEERS = Path(__file__).resolve().parents[1] / "bench" / "peers"
 
-from satpipe.io.raster import write_raster  # noqa: E402
+
+def _load(name: str) -> ModuleType:
+    """bench/peers/<name>.py, imported as peers_<name> so that its plain name clashes with nothing."""
+    spec = importlib.util.spec_from_file_location(f"peers_{name}", PEERS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+compare, measure, peer_configs = _load("compare"), _load("measure"), _load("peer_configs")
+agreement, polygon_area, roi_completeness = compare.agreement, compare.polygon_area, compare.roi_completeness
+run_measured = measure.run_measured
+cars_config, constant_dem, s2p_config = peer_configs.cars_config, peer_configs.constant_dem, peer_configs.s2p_config
 
 EPSG = 32631
 X0, Y0 = 500000.0, 4800000.0  # top-left corner of the test grids (UTM 31N)
