@@ -15,6 +15,8 @@ import rasterio
 from affine import Affine
 
 from satpipe.io.raster import write_raster
+from satpipe.pipelines.crop import rpc_text
+from tests.mvs_testkit import make_rpc
 
 PEERS = Path(__file__).resolve().parents[1] / "bench" / "peers"
 
@@ -28,7 +30,7 @@ def _load(name: str) -> ModuleType:
     return module
 
 
-compare, measure, peer_configs = _load("compare"), _load("measure"), _load("peer_configs")
+compare, measure, peer_configs, peers_run = _load("compare"), _load("measure"), _load("peer_configs"), _load("run")
 agreement, polygon_area, roi_completeness = compare.agreement, compare.polygon_area, compare.roi_completeness
 run_measured = measure.run_measured
 cars_config, constant_dem, s2p_config = peer_configs.cars_config, peer_configs.constant_dem, peer_configs.s2p_config
@@ -142,3 +144,16 @@ def test_peer_configs_set_what_the_comparison_needs(tmp_path):
     assert cars["output"]["geoid"] is False and "resolution" not in cars["output"]
     assert cars["input"]["initial_elevation"]["geoid"] is None
     assert cars["input"]["pairing"] == [["ref", "other"]]
+
+
+def test_a_scene_whose_sidecar_has_units_is_refused_for_the_peers(tmp_path):
+    rpc = make_rpc(32, 2.0)
+    image = write_raster(tmp_path / "images" / "v0.tif", np.zeros((32, 32), np.uint16), rpc=rpc)
+    sidecar = image.with_suffix(".rpc")
+    sidecar.write_text(rpc_text(rpc))
+    peers_run._check_rpc_readable_by_peers(image)  # GDAL reads the sidecar; plain numbers pass
+    with_units = [line + (" pixels" if line.startswith(("LINE_OFF", "SAMP_OFF")) else "")
+                  for line in rpc_text(rpc).splitlines()]
+    sidecar.write_text("\n".join(with_units) + "\n")
+    with pytest.raises(RuntimeError, match="not a number"):
+        peers_run._check_rpc_readable_by_peers(image)

@@ -117,23 +117,30 @@ def pleiades_dataset(data: Path, name: str) -> Dataset:
 
 
 def _make_synth_scene(folder: Path) -> None:
-    """The scene through `satpipe synth` when the command exists, else through its library."""
+    """The scene through `satpipe synth`."""
     cmd = [str(SATPIPE_EXE), "synth", "--preset", SYNTH["preset"], "--seed", str(SYNTH["seed"]),
            "--size", str(SYNTH["size"]), "--views", str(SYNTH["views"]), "--gsd", str(SYNTH["gsd"]),
-           "--camera", "trilinear",
-           "--out", str(folder)]
+           "--camera", "trilinear", "--out", str(folder)]
     done = subprocess.run(cmd, capture_output=True, text=True)
-    if done.returncode == 0:
-        return
-    if "not implemented" not in done.stderr:
+    if done.returncode != 0:
         raise RuntimeError(f"satpipe synth failed: {done.stderr.strip()}")
-    log.info("satpipe synth is not a command yet; using satpipe.synth.scene directly")
-    from satpipe.synth.scene import SceneConfig, make_scene, write_scene
 
-    config = SceneConfig(preset=SYNTH["preset"], seed=SYNTH["seed"], size=SYNTH["size"], views=SYNTH["views"],
-                         gsd=SYNTH["gsd"])
-    config.validate()
-    write_scene(make_scene(config), folder)
+
+def _check_rpc_readable_by_peers(image: Path) -> None:
+    """Refuse a scene whose RPC, as GDAL gives it, is not plain numbers (a sidecar with units).
+
+    Scenes made before `satpipe synth` wrote its `<id>.rpc` sidecars without units break
+    rpcm (S2P's RPC reader), which parses GDAL's RPC texts with float().
+    """
+    import rasterio
+
+    with rasterio.open(image) as ds:
+        tags = ds.tags(ns="RPC")
+    try:
+        float(tags["LINE_OFF"])
+    except (KeyError, ValueError):
+        raise RuntimeError(f"{image}: GDAL's RPC LINE_OFF is {tags.get('LINE_OFF')!r}, not a number; "
+                           f"delete {image.parents[1]} so that satpipe synth makes the scene again") from None
 
 
 def synth_dataset(out: Path) -> Dataset:
@@ -151,17 +158,11 @@ def synth_dataset(out: Path) -> Dataset:
         epsg, resolution = ds.crs.to_epsg(), abs(ds.transform.a)
     ring = [tuple(p) for p in scene.aoi["coordinates"][0]]
     settings = {"tile_size": 300, "horizontal_margin": 20, "vertical_margin": 5, "msk_erosion": 0}
-    # The peers get links to the images in a folder without the scene's <id>.rpc files: GDAL
-    # takes such a sidecar as the image's RPC (before the GeoTIFF tags) and reports its values
-    # with units ("383.5 pixels"), which rpcm, S2P's RPC reader, cannot parse.
-    linked = out / "synth" / "peer_images"
-    linked.mkdir(parents=True, exist_ok=True)
-    images = []
-    for v in views:
-        link = linked / Path(v.image).name
-        if not link.is_symlink():
-            link.symlink_to(Path(v.image).resolve())
-        images.append(link)
+    # the peers read the scene's images directly: GDAL takes the RPC from each image's
+    # <id>.rpc sidecar, which holds the same values as the GeoTIFF tags
+    images = [Path(v.image).resolve() for v in views]
+    for image in images:
+        _check_rpc_readable_by_peers(image)
     return Dataset(name="synth", images=images, roi=None, footprint=ring,
                    height_range=tuple(scene.height_range), epsg=epsg, resolution=resolution,
                    s2p_settings=settings, references={"truth": truth}, truth=truth, scene=folder)
