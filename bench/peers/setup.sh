@@ -9,7 +9,9 @@
 #   bash bench/peers/setup.sh s2p        # one of them
 #
 # Environment: PEERS_PYTHON (default python3; CARS 1.3.0 needs Python >= 3.10 and ships
-# wheels for 3.10-3.12), PEERS_ENVS (default bench/peers/envs).
+# wheels for 3.10-3.12), PEERS_ENVS (default bench/peers/envs), PEERS_NICE (niceness of the
+# pip steps, which compile S2P, srtm4 and a CARS plugin; default 10, so that other jobs on a
+# shared machine keep their CPU).
 set -euo pipefail
 
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
@@ -17,6 +19,7 @@ ENVS=${PEERS_ENVS:-$HERE/envs}
 PYTHON=${PEERS_PYTHON:-python3}
 S2P_VERSION=1.0b25
 CARS_VERSION=1.3.0
+NICE=${PEERS_NICE:-10}
 WHAT=${1:-all}
 
 log() { echo "[peers-setup] $*"; }
@@ -57,7 +60,7 @@ new_venv() {
     local dir=$1
     rm -rf "$dir"
     "$PYTHON" -m venv "$dir"
-    "$dir/bin/python" -m pip install --upgrade pip setuptools wheel
+    nice -n "$NICE" "$dir/bin/python" -m pip install --upgrade pip setuptools wheel
 }
 
 # S2P. Its setup.py pins pyproj<3 (pyproj 2.6 ships no wheels for Python 3.11 and builds only
@@ -77,7 +80,7 @@ install_s2p() {
     command -v gdal-config >/dev/null || { log "gdal-config missing: install libgdal-dev"; exit 1; }
     log "creating $env"
     new_venv "$env"
-    local pip=("$env/bin/python" -m pip install --no-cache-dir)
+    local pip=(nice -n "$NICE" "$env/bin/python" -m pip install --no-cache-dir)
     "${pip[@]}" numpy scipy "rasterio>=1.3" "pyproj>=3" utm plyfile "beautifulsoup4" lxml \
         requests filelock "srtm4>=1.1.2" "rpcm>=1.4.6" "plyflatten>=0.2.0" ransac
     "${pip[@]}" --no-deps --no-binary s2p "s2p==$S2P_VERSION"
@@ -103,7 +106,7 @@ install_cars() {
     fi
     log "creating $env"
     new_venv "$env"
-    "$env/bin/python" -m pip install "cars==$CARS_VERSION"
+    nice -n "$NICE" "$env/bin/python" -m pip install "cars==$CARS_VERSION"
     "$env/bin/cars" --version
     touch "$env/.installed-cars-$CARS_VERSION"
     log "CARS $CARS_VERSION installed in $env"
