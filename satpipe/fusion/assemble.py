@@ -1,9 +1,9 @@
 """Gather the tiles' results into the DSM rasters and the point cloud, one tile in memory at a time.
 
 Products (in `outdir`): dsm.tif (float32 heights), dsm_count.tif (uint16 points per cell,
-saturating at 65535), dsm_std.tif (float32 spread of the heights in each cell),
-dsm_filled_mask.tif (uint8, 1 where a hole was filled; only with hole filling) and
-points.<las|laz|ply> when asked. Rasters are Cloud-Optimized GeoTIFFs in the DSM CRS; heights
+saturating at 65535), dsm_std.tif (float32 spread of the heights in each cell), dsm_views.tif
+(uint8 height maps whose view sees the cell, satpipe.fusion.coverage), dsm_filled_mask.tif
+(uint8, 1 where a hole was filled; only with hole filling) and points.<las|laz|ply> when asked. Rasters are Cloud-Optimized GeoTIFFs in the DSM CRS; heights
 are WGS84 ellipsoidal metres with nodata -9999. Nothing appears under its final name
 unless every tile succeeded and at least one point survived.
 """
@@ -47,6 +47,9 @@ def _rasters(plan, outdir: Path) -> dict[str, StagedRaster]:
                                   description="points per cell", overview_resampling="NEAREST", **common),
         "dsm_std": StagedRaster(outdir / "dsm_std.tif", dtype="float32", nodata=NODATA, units="metre",
                                 description="standard deviation of the heights in the cell (m)", **common),
+        "dsm_views": StagedRaster(outdir / "dsm_views.tif", dtype="uint8", nodata=None,
+                                  description="height maps whose view sees the cell",
+                                  overview_resampling="NEAREST", **common),
     }
     if plan.config.fill_holes > 0:
         out["dsm_filled_mask"] = StagedRaster(outdir / "dsm_filled_mask.tif", dtype="uint8", nodata=None,
@@ -58,7 +61,9 @@ def _rasters(plan, outdir: Path) -> dict[str, StagedRaster]:
 def assemble(plan, reports: list[TileReport], outdir: str | Path, *, overwrite: bool = False) -> dict:
     """Write the products from the tile reports.
 
-    Returns {"products": {name: file name}, "stats": filter counts, "valid_cells": DSM cells with a height}.
+    Returns {"products": {name: file name}, "stats": filter counts, "valid_cells": DSM cells with a height,
+    "seen_cells": cells that enough views see to pass the consistency check (min_views + 1),
+    "valid_seen_cells": those of them with a height}.
     """
     outdir = Path(outdir)
     stats = total_stats(reports)
@@ -77,7 +82,8 @@ def assemble(plan, reports: list[TileReport], outdir: str | Path, *, overwrite: 
             for r in rasters.values():
                 stack.callback(r.discard)
             writer = None
-            valid_cells = 0
+            valid_cells = seen_cells = valid_seen_cells = 0
+            enough_views = plan.thresholds.min_views + 1
             if cfg.points != "none":
                 origin = (plan.grid.x_min, plan.grid.y_max, plan.hmin)
                 writer = stack.enter_context(PointWriter(outdir / f"points.{cfg.points}", cfg.points,
@@ -87,12 +93,17 @@ def assemble(plan, reports: list[TileReport], outdir: str | Path, *, overwrite: 
                     continue
                 core = plan.tiles[report.index].core
                 with np.load(report.path) as data:
-                    height = np.where(np.isfinite(data["height"]), data["height"], NODATA)
-                    valid_cells += int(np.isfinite(data["height"]).sum())
+                    has_height = np.isfinite(data["height"])
+                    height = np.where(has_height, data["height"], NODATA)
+                    seen = data["views"] >= enough_views
+                    valid_cells += int(has_height.sum())
+                    seen_cells += int(seen.sum())
+                    valid_seen_cells += int((seen & has_height).sum())
                     std = np.where(np.isfinite(data["std"]), data["std"], NODATA)
                     rasters["dsm"].write(height.astype(np.float32), core.row0, core.col0)
                     rasters["dsm_count"].write(np.minimum(data["count"], 65535).astype(np.uint16), core.row0, core.col0)
                     rasters["dsm_std"].write(std.astype(np.float32), core.row0, core.col0)
+                    rasters["dsm_views"].write(data["views"], core.row0, core.col0)
                     if "dsm_filled_mask" in rasters:
                         rasters["dsm_filled_mask"].write(data["filled"].astype(np.uint8), core.row0, core.col0)
                     if writer is not None:
@@ -111,4 +122,5 @@ def assemble(plan, reports: list[TileReport], outdir: str | Path, *, overwrite: 
     log.info("points: %d valid, %d removed by confidence, %d by consistency, %d as outliers, %d kept",
              stats["valid_pixels"], stats["removed_confidence"], stats["removed_consistency"],
              stats["removed_outliers"], stats["kept_points"])
-    return {"products": products, "stats": stats, "valid_cells": valid_cells}
+    return {"products": products, "stats": stats, "valid_cells": valid_cells, "seen_cells": seen_cells,
+            "valid_seen_cells": valid_seen_cells}

@@ -1,4 +1,4 @@
-"""One DSM tile, start to finish: points -> outlier removal -> cells -> small holes filled.
+"""One DSM tile, start to finish: points -> outlier removal -> cells -> small holes filled -> views.
 
 `fuse_tile(plan, tile)` is an independent task: it reads only the height-map windows the
 tile needs and leaves its core's rasters (and points, when a point cloud is asked for) in
@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from satpipe.fusion.coverage import views_seeing
 from satpipe.fusion.holes import fill_small_holes
 from satpipe.fusion.rasterize import rasterize
 from satpipe.fusion.tile_points import tile_points
@@ -27,7 +28,7 @@ STAT_KEYS = ("valid_pixels", "removed_confidence", "removed_consistency", "remov
 
 @dataclass
 class TileReport:
-    """What a tile produced: its file (None when it holds no point) and its filter counts."""
+    """What a tile produced: its file (its core's rasters, even without a point) and its filter counts."""
 
     index: int
     path: Path | None
@@ -35,7 +36,7 @@ class TileReport:
 
 
 def fuse_tile(plan, tile: Tile) -> TileReport:
-    """Fuse the points that land in `tile` into its core's height, count, spread and filled-mask rasters."""
+    """Fuse the points that land in `tile` into its core's height, count, spread, filled-mask and views rasters."""
     cfg = plan.config
     pts = tile_points(plan, tile)
     stats = dict(pts.stats)
@@ -49,13 +50,17 @@ def fuse_tile(plan, tile: Tile) -> TileReport:
     else:
         stats["removed_outliers"] = 0
     stats["kept_points"] = int(pts.core.sum())
-    if stats["kept_points"] == 0:
-        return TileReport(tile.index, None, stats)
-    cells = rasterize(plan.grid, tile.outer, pts.x, pts.y, pts.z, aggregate=cfg.aggregate,
-                      gaussian_sigma=cfg.gaussian_sigma_cells, gaussian_radius=cfg.gaussian_radius_cells)
-    height, filled = fill_small_holes(cells.height, cfg.fill_holes, tile.open_sides)
     core = tile.core.slices(inside=tile.outer)
-    arrays = dict(height=height[core], count=cells.count[core], std=cells.std[core], filled=filled[core])
+    if stats["kept_points"]:
+        cells = rasterize(plan.grid, tile.outer, pts.x, pts.y, pts.z, aggregate=cfg.aggregate,
+                          gaussian_sigma=cfg.gaussian_sigma_cells, gaussian_radius=cfg.gaussian_radius_cells)
+        height, filled = fill_small_holes(cells.height, cfg.fill_holes, tile.open_sides)
+        arrays = dict(height=height[core], count=cells.count[core], std=cells.std[core], filled=filled[core])
+    else:  # an empty tile still says which views see its cells
+        shape = tile.core.shape
+        arrays = dict(height=np.full(shape, np.nan, np.float32), count=np.zeros(shape, np.int64),
+                      std=np.full(shape, np.nan, np.float32), filled=np.zeros(shape, bool))
+    arrays["views"] = views_seeing(plan, tile.core, arrays["height"])
     if cfg.points != "none":
         c = pts.core
         arrays.update(x=pts.x[c], y=pts.y[c], z=pts.z[c], view=pts.view[c])

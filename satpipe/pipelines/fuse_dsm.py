@@ -3,8 +3,10 @@
 `run_fuse_dsm(scene_dir, outdir, config)` plans the fusion (satpipe.fusion.plan), runs
 `fuse_tile` on every DSM tile through the configured executor (serial or Dask), assembles
 the products, saves config.toml and writes outdir/scene.json last. The output scene is the
-input scene (paths re-rooted) with products dsm, dsm_count, dsm_std, dsm_filled_mask (with
-hole filling) and points (when asked) added, and the filter counts in info["fuse_dsm"].
+input scene (paths re-rooted) with products dsm, dsm_count, dsm_std, dsm_views,
+dsm_filled_mask (with hole filling) and points (when asked) added, and the filter counts in
+info["fuse_dsm"]. Completeness is given over the whole grid and over the cells that enough
+views see for a height to pass the consistency check (`completeness_seen`).
 """
 
 from __future__ import annotations
@@ -83,6 +85,8 @@ def run_fuse_dsm(inputs: str | os.PathLike | Scene, outdir: str | os.PathLike,
             "stats": result["stats"],
             "n_points": result["stats"]["kept_points"],
             "completeness": result["valid_cells"] / (grid.width * grid.height),
+            "seen_cells": result["seen_cells"],
+            "completeness_seen": (result["valid_seen_cells"] / result["seen_cells"]) if result["seen_cells"] else None,
             "config": to_dict(config),
         }
         out = Scene(views=scene.views, aoi=scene.aoi, height_range=scene.height_range, gsd=scene.gsd,

@@ -266,7 +266,9 @@ def _run_stage(stage: PlannedStage, upstream: dict[str, Path], run: RunConfig,
         grid = manifest["grid"]
         return {"crs": manifest["crs"], "resolution": manifest["resolution"],
                 "size": [grid["width"], grid["height"]], "tiles": manifest["tiles"],
-                "n_points": manifest["n_points"], "completeness": round(manifest["completeness"], 4)}
+                "n_points": manifest["n_points"], "completeness": round(manifest["completeness"], 4),
+                "completeness_seen": (None if manifest["completeness_seen"] is None
+                                      else round(manifest["completeness_seen"], 4))}
     from satpipe.pipelines.evaluate import EvaluateInputs, run_evaluate
 
     metrics = run_evaluate(EvaluateInputs(estimates=[upstream["dsm"]], truth=Path(run.truth),
@@ -279,7 +281,7 @@ _OUTPUTS = {
     "adjust": ["scene.json", "adjust_report.json"],
     "select-views": ["scene.json", "pairs.json"],
     "infer": ["scene.json", "heights/<view>.tif", "confidence/<view>.tif"],
-    "fuse-dsm": ["scene.json", "dsm.tif", "dsm_count.tif", "dsm_std.tif"],
+    "fuse-dsm": ["scene.json", "dsm.tif", "dsm_count.tif", "dsm_std.tif", "dsm_views.tif"],
     "evaluate": ["metrics.json", "report.md", "figures/*.png"],
 }
 

@@ -1,0 +1,78 @@
+"""How many height maps' views see each DSM cell: where a fused height can exist at all.
+
+A height needs at least two views (the reference and a source), and the consistency check
+asks for min_views + 1 height maps that see the point. Near the edges of a scene the views'
+footprints part (a tilted view's footprint moves with the terrain height, and images are
+rotated against the north-up grid), so the grid holds cells that fewer views see: those
+stay empty by design, and completeness is only meaningful over the cells enough views see.
+
+A view sees a cell that holds a height when its image holds the projection of the cell
+centre at that height (pixel centres at -0.5 .. size - 0.5; occlusions are ignored). An
+empty cell has no height: it counts the views that see it at some height of the maps'
+range, so the count never understates what could be seen, and completeness over the seen
+cells never overstates. Each cell is decided alone, so the result does not depend on the tiling.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from satpipe.fusion.tiles import GridWindow
+
+#: pieces of the height range an empty cell's projection is followed along (RPCs are
+#: nearly linear in height, so a few straight pieces follow the curve closely)
+HEIGHT_PIECES = 4
+
+
+def _inside(col: np.ndarray, row: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(N,) bool: image points (pixel-centre convention) on the image; NaN is outside."""
+    return (col >= -0.5) & (col < width - 0.5) & (row >= -0.5) & (row < height - 0.5)
+
+
+def _segment_meets_image(c0: np.ndarray, r0: np.ndarray, c1: np.ndarray, r1: np.ndarray,
+                         width: int, height: int) -> np.ndarray:
+    """(N,) bool: the segments (c0, r0) -> (c1, r1) cross the image rectangle (Liang-Barsky clipping)."""
+    t_lo = np.zeros(c0.shape)
+    t_hi = np.ones(c0.shape)
+    for p0, p1, size in ((c0, c1, width), (r0, r1, height)):
+        lo, hi = -0.5, size - 0.5
+        d = p1 - p0
+        flat = np.abs(d) < 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ta = np.where(flat, -np.inf, (lo - p0) / d)
+            tb = np.where(flat, np.inf, (hi - p0) / d)
+        t_lo = np.maximum(t_lo, np.minimum(ta, tb))
+        t_hi = np.minimum(t_hi, np.maximum(ta, tb))
+        t_hi = np.where(flat & ~((p0 >= lo) & (p0 < hi)), -np.inf, t_hi)  # parallel and outside
+    return t_lo <= t_hi  # NaN ends compare False
+
+
+def views_seeing(plan, window: GridWindow, height: np.ndarray) -> np.ndarray:
+    """(rows, cols) uint8: height maps whose view sees each cell of `window`.
+
+    height: (rows, cols) fused heights of the window, NaN where a cell is empty.
+    """
+    x, y = plan.grid.cell_centres(window)  # (rows, cols) each
+    has = np.isfinite(height)
+    empty = ~has
+    levels = np.linspace(plan.hmin, plan.hmax, HEIGHT_PIECES + 1)
+    count = np.zeros(window.shape, dtype=np.int64)
+    for m in plan.maps:
+        rpc = m.rpc_model()
+        lon, lat = plan.transformer.to_lonlat(x, y, lon_centre=rpc.lon_offset)
+        seen = np.zeros(window.shape, dtype=bool)
+        with np.errstate(invalid="ignore", over="ignore"):
+            if has.any():
+                c, r = rpc.projection(lon[has], lat[has], height[has].astype(np.float64))
+                seen[has] = _inside(c, r, m.width, m.height)
+            if empty.any():
+                le, la = lon[empty], lat[empty]  # (K,)
+                hit = np.zeros(le.shape, dtype=bool)
+                c_prev, r_prev = rpc.projection(le, la, np.full(le.shape, levels[0]))
+                for h in levels[1:]:
+                    c, r = rpc.projection(le, la, np.full(le.shape, h))
+                    hit |= _segment_meets_image(c_prev, r_prev, c, r, m.width, m.height)
+                    c_prev, r_prev = c, r
+                seen[empty] = hit
+        count += seen
+    return np.minimum(count, 255).astype(np.uint8)
