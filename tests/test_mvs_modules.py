@@ -157,3 +157,14 @@ def test_model_config_refuses_bad_planes():
 
     with pytest.raises(ConfigError, match="multiples of 4"):
         ModelConfig(planes=[64, 30, 8]).validate()
+
+
+def test_regularization_inference_path_matches_autograd_path():
+    """Without autograd the skips are added in place: the logits must not change."""
+    torch.manual_seed(3)
+    reg = CostRegularization(16, 16).eval()
+    vol = torch.randn(1, 16, 8, 12, 16).contiguous(memory_format=torch.channels_last_3d)
+    expected = reg(vol)
+    with torch.inference_mode():
+        fast = reg(vol.clone())
+    assert torch.allclose(fast, expected.detach(), rtol=1e-5, atol=1e-6)

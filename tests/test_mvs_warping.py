@@ -102,3 +102,42 @@ def test_source_mask_and_unseen_voxels_are_neutral():
     unseen = ~covered[0, 0]
     col = vol[0, 0][unseen]  # (n, 3)
     assert unseen.any() and (col > 0).all() and torch.allclose(col, col[:, :1].expand_as(col))
+
+
+def test_blocked_inplace_cost_volume_matches_the_autograd_path(monkeypatch):
+    """Inference builds the volume in small row blocks, in place; training in one out-of-place block.
+
+    Both must give the same volume (float rounding) and coverage, also where a source's mask
+    and window edges leave voxels unseen (the neutral fill) and with several sources.
+    """
+    import satpipe.mvs.cost_volume as cv
+
+    size = 48
+    ref = make_rpc(size, 2.5, nonlinear=2e-3)
+    srcs = [make_rpc(size, 2.5, tilt_row_deg=22, rotation_deg=5, shift=(4, -3), nonlinear=2e-3),
+            make_rpc(size, 2.5, tilt_row_deg=-18, shift=(-6, 2), nonlinear=2e-3)]
+    ref_img, ref_h = render(ref, size)
+    tr = TorchRPC.from_models(ref)
+    torch.manual_seed(0)
+    ref_feat = torch.randn(1, 3, size, size) + torch.from_numpy(ref_img)[None, None]
+    feats, fields, masks = [], [], []
+    for k, s in enumerate(srcs):
+        img, _ = render(s, size)
+        feats.append(torch.randn(1, 3, size, size) * 0.1 + torch.from_numpy(img)[None, None])
+        (field,) = build_warp_fields(tr, [TorchRPC.from_models(s)], [(size, size)], size, size, 1,
+                                     torch.tensor([800.0], dtype=F64), torch.tensor([1200.0], dtype=F64))
+        fields.append(field)
+        mask = torch.ones(1, 1, size, size)
+        mask[..., : size // 3] = 0.0 if k == 0 else 1.0  # source 0 sees only its lower two thirds
+        masks.append(mask)
+    offsets = torch.linspace(-60.0, 60.0, 12, dtype=F64)
+    heights = torch.from_numpy(ref_h)[None, None] + offsets.view(1, -1, 1, 1)
+    heights[..., : size // 4, : size // 4] += 400.0  # a corner no source sees at any hypothesis
+    expected, covered = variance_cost_volume(ref_feat, feats, fields, heights, chunk=5, src_masks=masks)
+    assert not covered.all() and covered.float().mean() > 0.5
+    monkeypatch.setattr(cv, "BLOCK_VOXELS", 7 * size)  # blocks of a row or two, ragged at the ends
+    with torch.inference_mode():
+        fast, fast_covered = variance_cost_volume(ref_feat, feats, fields, heights, chunk=5, src_masks=masks)
+    assert fast.is_contiguous(memory_format=torch.channels_last_3d)
+    assert torch.equal(fast_covered, covered)
+    assert torch.allclose(fast, expected.detach(), rtol=1e-5, atol=1e-6)

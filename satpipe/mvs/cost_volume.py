@@ -1,4 +1,4 @@
-"""Variance cost volume over N views, built hypothesis chunk by hypothesis chunk.
+"""Variance cost volume over N views, built block by block.
 
 For every reference pixel and height hypothesis, the reference feature and the warped
 source features are compared by their per-channel variance (MVSNet). Sources that do not
@@ -6,8 +6,12 @@ see a voxel (outside their window or their image) are left out of that voxel's v
 so a view that covers only part of the tile still helps where it can; a voxel no source
 sees gets the mean cost of its pixel's other hypotheses (neutral), not the variance 0 of
 the reference alone, which would read as a perfect match.
-Without autograd the sums are accumulated in place. Chunking the hypothesis dimension
-bounds the memory of the warped features to `chunk` planes at a time.
+
+The volume is built `chunk` hypotheses at a time. Without autograd each chunk is further
+cut into blocks of rows of about `BLOCK_VOXELS` voxels: the sum and the sum of squares over
+the views are accumulated in place in the block's buffers, which stay in the CPU caches
+(a few MiB), and the variance is written straight into the channels-last volume. With
+autograd (training) a chunk is one block, out-of-place, as the backward pass needs.
 """
 
 from __future__ import annotations
@@ -15,6 +19,9 @@ from __future__ import annotations
 import torch
 
 from satpipe.mvs.warping import WarpField, warp_features
+
+#: voxels per block without autograd: 16-channel float32 buffers of 4 MiB
+BLOCK_VOXELS = 1 << 16
 
 
 def variance_cost_volume(ref_feat: torch.Tensor, src_feats: list[torch.Tensor], fields: list[WarpField],
@@ -32,40 +39,59 @@ def variance_cost_volume(ref_feat: torch.Tensor, src_feats: list[torch.Tensor], 
     M = heights.shape[1]
     out = torch.empty(B, C, h, w, M, dtype=ref_feat.dtype, device=ref_feat.device,
                       memory_format=torch.channels_last_3d)
-    ref = ref_feat.unsqueeze(-1)  # (B, C, h, w, 1)
     hyp_all = heights.permute(0, 2, 3, 1)  # (B, h, w, M)
-    covered = torch.zeros(B, 1, h, w, dtype=torch.bool, device=ref_feat.device)
     inplace = not torch.is_grad_enabled()
     seen = torch.empty(B, 1, h, w, M, dtype=torch.bool, device=ref_feat.device)
-    ref_sq = ref * ref
+    ref_all = ref_feat.unsqueeze(-1)  # (B, C, h, w, 1)
+    ref_sq_all = ref_all * ref_all
+    masks = src_masks or [None] * len(src_feats)
+    # channels-last sources: the 4 corners' channels grid_sample reads lie together in memory
+    src_feats = [f.contiguous(memory_format=torch.channels_last) for f in src_feats]
     for m0 in range(0, M, chunk):
-        hyp = hyp_all[..., m0:m0 + chunk].contiguous()
-        total = total_sq = count = None
-        for feat, field, mask in zip(src_feats, fields, src_masks or [None] * len(src_feats)):
-            warped, valid = warp_features(feat, field, hyp, mask)  # (B, C, h, w, mc), (B, 1, h, w, mc)
-            if total is None:
-                total = warped + ref
-                total_sq = torch.addcmul(ref_sq, warped, warped)
-                count = valid + 1.0
-            elif inplace:
-                total.add_(warped)
-                total_sq.addcmul_(warped, warped)
-                count.add_(valid)
-            else:
-                total = total + warped
-                total_sq = total_sq + warped * warped
-                count = count + valid
-        if inplace:
-            total.div_(count)
-            out[..., m0:m0 + chunk] = total_sq.div_(count).sub_(total.mul_(total))
-        else:
-            mean = total / count
-            out[..., m0:m0 + chunk] = total_sq / count - mean * mean
-        seen[..., m0:m0 + chunk] = count > 1.5
+        mc = min(chunk, M - m0)
+        rows = max(1, BLOCK_VOXELS // (B * w * mc)) if inplace else h
+        for r0 in range(0, h, rows):
+            r1 = min(r0 + rows, h)
+            hyp = hyp_all[:, r0:r1, :, m0:m0 + mc].contiguous()  # (B, hb, w, mc)
+            block = (slice(None), slice(None), slice(r0, r1), slice(None), slice(m0, m0 + mc))
+            count = _block_variance(ref_all[:, :, r0:r1], ref_sq_all[:, :, r0:r1], src_feats,
+                                    [f.rows(r0, r1) for f in fields], hyp, masks, out, block, inplace)
+            seen[block] = count > 1.5
     covered = seen.any(dim=-1)
     if not bool(seen.all()):
         out = _fill_unseen(out, seen, inplace)
     return out, covered
+
+
+def _block_variance(ref: torch.Tensor, ref_sq: torch.Tensor, src_feats: list[torch.Tensor],
+                    fields: list[WarpField], hyp: torch.Tensor, masks: list[torch.Tensor | None],
+                    out: torch.Tensor, block: tuple[slice, ...], inplace: bool) -> torch.Tensor:
+    """Write the variance of one block into out[block]; return its view counts (B, 1, hb, w, mc).
+
+    ref, ref_sq: (B, C, hb, w, 1) reference features and their squares; hyp: (B, hb, w, mc).
+    """
+    total = total_sq = count = None
+    for feat, field, mask in zip(src_feats, fields, masks):
+        warped, valid = warp_features(feat, field, hyp, mask)  # (B, C, hb, w, mc), (B, 1, hb, w, mc)
+        if total is None:
+            total_sq = torch.addcmul(ref_sq, warped, warped)
+            total = warped.add_(ref) if inplace else warped + ref
+            count = valid.add_(1.0) if inplace else valid + 1.0
+        elif inplace:
+            total.add_(warped)
+            total_sq.addcmul_(warped, warped)
+            count.add_(valid)
+        else:
+            total = total + warped
+            total_sq = total_sq + warped * warped
+            count = count + valid
+    if inplace:
+        mean = total.div_(count)
+        out[block] = total_sq.div_(count).sub_(mean.mul_(mean))  # a transposing copy: the fast kernel
+    else:
+        mean = total / count
+        out[block] = total_sq / count - mean * mean
+    return count
 
 
 def _fill_unseen(volume: torch.Tensor, seen: torch.Tensor, inplace: bool) -> torch.Tensor:
@@ -74,13 +100,26 @@ def _fill_unseen(volume: torch.Tensor, seen: torch.Tensor, inplace: bool) -> tor
     With the reference alone a voxel's variance is 0, which would read as a perfect match;
     the mean of the pixel's other hypotheses (of the whole volume where the pixel has none)
     makes it neutral instead. volume: (B, C, h, w, M); seen: (B, 1, h, w, M) bool.
+    Without autograd only the pixels with an unseen voxel are gathered and rewritten.
     """
-    sf = seen.to(volume.dtype)
-    n = sf.sum(dim=-1, keepdim=True)  # (B, 1, h, w, 1)
-    weighted = volume * sf
-    pixel_mean = weighted.sum(dim=-1, keepdim=True) / n.clamp(min=1.0)  # (B, C, h, w, 1)
-    all_mean = weighted.sum(dim=(2, 3, 4), keepdim=True) / sf.sum(dim=(2, 3, 4), keepdim=True).clamp(min=1.0)
-    fill = torch.where(n > 0, pixel_mean, all_mean)  # (B, C, h, w, 1)
-    if inplace:
-        return volume.mul_(sf).add_(fill * (1.0 - sf))
-    return torch.where(seen, volume, fill)
+    if not inplace:
+        sf = seen.to(volume.dtype)
+        n = sf.sum(dim=-1, keepdim=True)  # (B, 1, h, w, 1)
+        weighted = volume * sf
+        pixel_mean = weighted.sum(dim=-1, keepdim=True) / n.clamp(min=1.0)  # (B, C, h, w, 1)
+        all_mean = weighted.sum(dim=(2, 3, 4), keepdim=True) / sf.sum(dim=(2, 3, 4), keepdim=True).clamp(min=1.0)
+        fill = torch.where(n > 0, pixel_mean, all_mean)  # (B, C, h, w, 1)
+        return torch.where(seen, volume, fill)
+    # unseen voxels hold exactly 0 (the reference alone), so plain sums are sums over seen voxels
+    voxels = volume.permute(0, 2, 3, 4, 1)  # (B, h, w, M, C), a view of the channels-last memory
+    seen_v = seen[:, 0]  # (B, h, w, M)
+    all_mean = voxels.sum(dim=(1, 2, 3)) / seen_v.sum(dim=(1, 2, 3)).clamp(min=1).to(volume.dtype)[:, None]  # (B, C)
+    partial = ~seen_v.all(dim=-1)  # (B, h, w): pixels with an unseen voxel
+    b, i, j = partial.nonzero(as_tuple=True)
+    cols = voxels[b, i, j]  # (n, M, C)
+    sf = seen_v[b, i, j].to(volume.dtype).unsqueeze(-1)  # (n, M, 1)
+    n = sf.sum(dim=1, keepdim=True)  # (n, 1, 1)
+    pixel_mean = (cols * sf).sum(dim=1, keepdim=True) / n.clamp(min=1.0)  # (n, 1, C)
+    fill = torch.where(n > 0, pixel_mean, all_mean[b].unsqueeze(1))
+    voxels[b, i, j] = torch.where(sf > 0, cols, fill)
+    return volume

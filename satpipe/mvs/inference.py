@@ -303,7 +303,7 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
                 masks.append(sin)
                 rpcs.append(s.rpc.cropped(x0, y0))
             hr = torch.tensor([ranges[k]], dtype=torch.float64, device=device)
-            with torch.no_grad():
+            with torch.inference_mode():
                 out = model([torch.from_numpy(i)[None, None].to(device) for i in images],
                             [TorchRPC.from_models(r, device) for r in rpcs], hr, g,
                             [torch.from_numpy(m.astype(np.float32))[None, None].to(device) for m in masks])

@@ -53,8 +53,12 @@ class CostRegularization(nn.Module):
         volume = volume.contiguous(memory_format=torch.channels_last_3d)
         x1 = self.c1(self.down1(volume))  # (B, base, h/2, w/2, M/2)
         x2 = self.c2(self.down2(x1))  # (B, 2base, h/4, w/4, M/4)
-        x1 = x1 + self.up2(x2)
-        x0 = volume + self.up1(x1)  # (B, C, h, w, M), channels-last memory
+        if torch.is_grad_enabled():
+            x1 = x1 + self.up2(x2)
+            x0 = volume + self.up1(x1)  # (B, C, h, w, M), channels-last memory
+        else:  # inference: the skips are added into the fresh decoder outputs, no new volume
+            x1 = self.up2(x2).add_(x1)
+            x0 = self.up1(x1).add_(volume)
         # the 1x1x1 convolution as a matmul over channels (what the CL memory holds innermost);
         # the same weights, without the slow 1x1x1 kernel torch picks on one thread
         w = self.logits.weight.view(1, -1)

@@ -60,9 +60,13 @@ class WarpField:
         t = ((heights - self.mid.view(-1, 1, 1, 1)) / self.half.view(-1, 1, 1, 1)).unsqueeze(-1)
         deg = self.coef.shape[1] - 1
         g = self.coef[:, deg].unsqueeze(3) * t
-        for k in range(deg - 1, 0, -1):  # Horner
-            g = (g + self.coef[:, k].unsqueeze(3)) * t
-        return g + self.coef[:, 0].unsqueeze(3)
+        for k in range(deg - 1, 0, -1):  # Horner, in place on the fresh g
+            g.add_(self.coef[:, k].unsqueeze(3)).mul_(t)
+        return g.add_(self.coef[:, 0].unsqueeze(3))
+
+    def rows(self, r0: int, r1: int) -> "WarpField":
+        """The field of stage rows r0:r1 (a view, no copy)."""
+        return WarpField(coef=self.coef[:, :, r0:r1], mid=self.mid, half=self.half)
 
     def coords(self, heights: torch.Tensor, src_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, h, w, M) heights -> full-res source (col, row) in a window of size (H, W) (for tests)."""
@@ -154,12 +158,13 @@ def warp_features(src_feat: torch.Tensor, field: WarpField, heights: torch.Tenso
     _, h, w, M = heights.shape
     g = field.grid(heights).to(src_feat.dtype)  # (B, h, w, M, 2)
     valid = (g.abs() <= 1.0).all(dim=-1)  # NaN compares False
-    if src_mask is not None:
-        inside = F.grid_sample(src_mask, torch.nan_to_num(g, nan=4.0).view(B, h, w * M, 2), mode="bilinear",
-                               padding_mode="zeros", align_corners=False)
-        valid &= inside.view(B, h, w, M) > 0.5
     # points outside (and NaN) go far outside, where zero padding gives exact zeros
-    g = torch.where(valid.unsqueeze(-1), g, torch.full_like(g, 4.0))
+    g.masked_fill_(~valid.unsqueeze(-1), 4.0)
+    if src_mask is not None:
+        inside = F.grid_sample(src_mask, g.view(B, h, w * M, 2), mode="bilinear", padding_mode="zeros",
+                               align_corners=False)
+        valid &= inside.view(B, h, w, M) > 0.5
+        g.masked_fill_(~valid.unsqueeze(-1), 4.0)
     out = F.grid_sample(src_feat, g.view(B, h, w * M, 2), mode="bilinear", padding_mode="zeros",
                         align_corners=False)
     return out.view(B, C, h, w, M), valid.unsqueeze(1).to(src_feat.dtype)
