@@ -1,6 +1,7 @@
 """Benchmark of `satpipe infer`: three-view throughput, peak RSS, time share per component.
 
 Usage:  .venv/bin/python bench/infer.py [--sizes 1024,4096] [--tiles 256,512,1024] [--threads N]
+        .venv/bin/python bench/infer.py --memory-model    # fit the constants of satpipe/mvs/memory.py
 
 The benchmark makes its own scene: three views (nadir, -22 and +22 degrees along track,
 2.5 m GSD) of a textured ground with relief, images rendered by resampling one ground
@@ -9,6 +10,9 @@ learned, so the shipped weights are used when present and a freshly initialised 
 otherwise. Each configuration runs in its own process (peak RSS is that process's
 ru_maxrss); the time is that of run_infer for one reference view with two sources, without
 interpreter start-up. The component shares come from torch's profiler on one tile.
+--memory-model runs single tiles (sizes 256-640, two and three views, two plane sets) in
+fresh processes, measures each forward pass's peak RSS above the RSS before it, and fits
+the fixed, per-voxel and per-pixel terms of satpipe.mvs.memory by least squares.
 """
 
 from __future__ import annotations
@@ -178,6 +182,84 @@ def component_shares(scene: str, tile: int, weights: str, threads: int) -> dict[
     return {k: v / total for k, v in shares.items()}
 
 
+def tile_inputs(scene: str, tile: int, views: int):
+    """The model's inputs for the first tile of `tile` pixels with `views` views, and the windows' pixels."""
+    import torch
+
+    from satpipe.geometry.rpc_torch import TorchRPC
+    from satpipe.io.raster import open_raster
+    from satpipe.io.scene import load_scene
+    from satpipe.mvs.inference import plan_tiles, read_window, source_windows
+    from satpipe.mvs.radiometry import normalize_radiometry
+
+    sc = load_scene(scene)
+    ref, srcs = sc.views[0], sc.views[1:views]
+    t = plan_tiles(ref.width, ref.height, tile, 64)[0]
+    lo, hi = sc.height_range
+    with open_raster(ref.image) as ds:
+        img, ok = read_window(ds, t.x0, t.y0, t.w, t.h)
+    images, rpcs, masks, window_px = [normalize_radiometry(img, ok)], [ref.rpc_model().cropped(t.x0, t.y0)], [ok], []
+    for s in srcs:
+        (x0, y0, w, h), = source_windows(ref.rpc_model(), s.rpc_model(), [t], [(lo, hi)], 16)
+        with open_raster(s.image) as ds:
+            simg, sok = read_window(ds, x0, y0, w, h)
+        images.append(normalize_radiometry(simg, sok))
+        rpcs.append(s.rpc_model().cropped(x0, y0))
+        masks.append(sok)
+        window_px.append(w * h)
+    args = ([torch.from_numpy(i)[None, None] for i in images], [TorchRPC.from_models(r) for r in rpcs],
+            torch.tensor([[lo, hi]], dtype=torch.float64), torch.tensor([sc.gsd], dtype=torch.float64),
+            [torch.from_numpy(m.astype(np.float32))[None, None] for m in masks])
+    return args, (t.w, t.h), window_px
+
+
+def memory_child(scene: str, tile: int, views: int, planes: list[int], weights: str) -> dict:
+    """Peak RSS of one tile's forward pass above the RSS before it (inference mode, one thread)."""
+    import psutil
+    import torch
+
+    from satpipe.mvs.inference import fuse_batchnorm
+    from satpipe.mvs.weights_file import load_weights
+
+    torch.set_num_threads(1)
+    model = fuse_batchnorm(load_weights(weights, {"planes": planes})[0])
+    args, (tw, th), window_px = tile_inputs(scene, tile, views)
+    before = psutil.Process().memory_info().rss
+    with torch.inference_mode():
+        model(*args)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return {"tile": [tw, th], "planes": planes, "window_px": window_px, "bytes": peak - before}
+
+
+def memory_model(scene: str, weights: str) -> None:
+    """Fit FIXED_BYTES, BYTES_PER_VOXEL and BYTES_PER_PIXEL of satpipe.mvs.memory; print the table."""
+    from satpipe.mvs.memory import MIB, SAFETY, stage_voxels, tile_peak_bytes
+
+    runs = []
+    for tile, views, planes in [(256, 3, [64, 32, 8]), (384, 3, [64, 32, 8]), (512, 3, [64, 32, 8]),
+                                (640, 3, [64, 32, 8]), (512, 2, [64, 32, 8]), (384, 2, [64, 32, 8]),
+                                (512, 3, [32, 16, 4]), (384, 3, [96, 48, 16])]:
+        cmd = [sys.executable, __file__, "--memory-child", scene, str(tile), str(views), json.dumps(planes), weights]
+        res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        if res.returncode:
+            print(res.stderr, file=sys.stderr)
+            raise SystemExit(1)
+        runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    rows = [[1.0, stage_voxels(*r["tile"], r["planes"]), r["tile"][0] * r["tile"][1] + sum(r["window_px"])]
+            for r in runs]
+    fixed, per_voxel, per_pixel = np.linalg.lstsq(np.array(rows), np.array([r["bytes"] for r in runs]), rcond=None)[0]
+    print(f"fit: FIXED_BYTES = {fixed / MIB:.0f} MiB, BYTES_PER_VOXEL = {per_voxel:.0f}, "
+          f"BYTES_PER_PIXEL = {per_pixel:.0f}\n")
+    print("| tile | views | planes | largest stage voxels | pixels (tile + windows) | measured (MiB) "
+          "| fit (MiB) | estimate in use x SAFETY (MiB) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r, (_, vox, px) in zip(runs, rows):
+        fit = fixed + per_voxel * vox + per_pixel * px
+        used = SAFETY * tile_peak_bytes(*r["tile"], r["planes"], r["window_px"])
+        print(f"| {r['tile'][0]}x{r['tile'][1]} | {len(r['window_px']) + 1} | {r['planes']} | {vox / 1e6:.2f} M "
+              f"| {px / 1e6:.2f} M | {r['bytes'] / MIB:.0f} | {fit / MIB:.0f} | {used / MIB:.0f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="1024,4096")
@@ -185,15 +267,27 @@ def main() -> None:
     ap.add_argument("--big-tile", type=int, default=512, help="tile size for the larger images")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--workdir", default=None)
+    ap.add_argument("--memory-model", action="store_true", help="fit the tile memory model instead")
     ap.add_argument("--child", nargs=4, metavar=("SCENE", "TILE", "WEIGHTS", "OUT"), help=argparse.SUPPRESS)
+    ap.add_argument("--memory-child", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         scene, tile, weights, out = args.child
         print(json.dumps(child(scene, int(tile), weights, args.threads, out)))
         return
+    if args.memory_child:
+        scene, tile, views, planes, weights = args.memory_child
+        print(json.dumps(memory_child(scene, int(tile), int(views), json.loads(planes), weights)))
+        return
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench_infer_"))
     weights = weights_file(work)
     sizes = [int(s) for s in args.sizes.split(",")]
+    if args.memory_model:
+        scene = work / f"scene_{sizes[0]}"
+        if not (scene / "scene.json").exists():
+            make_scene(scene, sizes[0])
+        memory_model(str(scene), weights)
+        return
     tiles = [int(t) for t in args.tiles.split(",")]
     rows = []
     for size in sizes:

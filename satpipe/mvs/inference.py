@@ -25,7 +25,7 @@ import torch
 from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 from rasterio.windows import Window
 
-from satpipe.errors import GeometryError, InputError
+from satpipe.errors import GeometryError, InputError, ResourceError
 from satpipe.geometry.rpc import RPCModel
 from satpipe.geometry.rpc_torch import TorchRPC
 from satpipe.io.raster import open_raster
@@ -257,20 +257,31 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
                gsd: float, out_heights: Path, out_confidence: Path, *, tile: int = 512, overlap: int = 64,
                source_margin: int = 16, device: torch.device | str = "cpu", out_slope: Path | None = None,
                out_slope_direction: Path | None = None, coarse: tuple[np.ndarray, int, float] | None = None,
-               progress: Callable[[int, int], None] | None = None) -> ViewResult:
+               progress: Callable[[int, int], None] | None = None, memory_limit_gib: float = 0.0) -> ViewResult:
     """Infer the reference view's heights tile by tile and write the rasters (atomically).
 
     coarse: (height map, factor, share at the range limits) of a coarse pass; each tile then
     searches the heights that map gives it (`tile_ranges`) instead of the whole range.
+    On CPU the tile is first checked against the memory available (capped by
+    `memory_limit_gib` when > 0): a tile that would not fit is shrunk with a warning, and a
+    ResourceError is raised when not even the smallest one fits.
     """
     import time
 
     t_start = time.time()
     device = torch.device(device)
     lo, hi = float(height_range[0]), float(height_range[1])
-    tiles = plan_tiles(ref.width, ref.height, tile, overlap)
-    ranges = tile_ranges(coarse[0], coarse[1], tiles, (lo, hi), gsd) if coarse is not None else [(lo, hi)] * len(tiles)
-    windows = [source_windows(ref.rpc, s.rpc, tiles, ranges, source_margin) for s in sources]
+
+    def plan(size: int):
+        tiles = plan_tiles(ref.width, ref.height, size, overlap)
+        ranges = (tile_ranges(coarse[0], coarse[1], tiles, (lo, hi), gsd) if coarse is not None
+                  else [(lo, hi)] * len(tiles))
+        return tiles, ranges, [source_windows(ref.rpc, s.rpc, tiles, ranges, source_margin) for s in sources]
+
+    tiles, ranges, windows = plan(tile)
+    if device.type == "cpu":
+        tiles, ranges, windows = _fit_memory(tile, plan, (tiles, ranges, windows), model.config.planes,
+                                             memory_limit_gib, ref.image)
     g = torch.tensor([gsd], dtype=torch.float64, device=device)
     n_valid = n_limit = 0
     with ExitStack() as stack:
@@ -339,9 +350,29 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
                       search_range_m=float(np.mean([b - a for a, b in ranges])), seconds=time.time() - t_start)
 
 
+def _fit_memory(tile: int, plan, planned, planes: list[int], memory_limit_gib: float, image: Path):
+    """The tile plan `planned` for `tile` if its tiles fit in memory, else the plan of a smaller tile."""
+    from satpipe.mvs.memory import MIB, SAFETY, available_bytes, fit_tile, tile_peak_bytes
+
+    plans = {tile: planned}
+
+    def needed(size: int) -> float:
+        if size not in plans:
+            plans[size] = plan(size)
+        tiles, _, windows = plans[size]
+        return tile_peak_bytes(tiles[0].w, tiles[0].h, planes, [w[0][2] * w[0][3] for w in windows])
+
+    fit = fit_tile(tile, needed, available_bytes(memory_limit_gib), path=image)
+    if fit.shrunk_from is not None:
+        log.warning("%s: a %d-pixel tile would need about %.0f MiB of the %.0f MiB available; using %d-pixel tiles "
+                    "(about %.0f MiB)", image, tile, SAFETY * needed(tile) / MIB, fit.available_bytes / MIB,
+                    fit.tile, fit.needed_bytes / MIB)
+    return plans[fit.tile]
+
+
 def coarse_pass(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], height_range: tuple[float, float],
-                gsd: float, factor: int, workdir: Path, *, tile: int = 512,
-                device="cpu") -> tuple[np.ndarray, int, float] | None:
+                gsd: float, factor: int, workdir: Path, *, tile: int = 512, device="cpu",
+                memory_limit_gib: float = 0.0) -> tuple[np.ndarray, int, float] | None:
     """Heights of the reference at 1/factor resolution over the whole range (None if too small).
 
     Returns (coarse heights, factor, share of pixels at a limit of the range).
@@ -356,8 +387,12 @@ def coarse_pass(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], he
         return None
     workdir.mkdir(parents=True, exist_ok=True)
     small = [write_decimated(v, factor, workdir / f"{v.id}.tif") for v in [ref, *sources]]
-    result = infer_view(model, small[0], small[1:], height_range, gsd * factor, workdir / "heights.tif",
-                        workdir / "confidence.tif", tile=tile, overlap=32, device=device)
+    try:
+        result = infer_view(model, small[0], small[1:], height_range, gsd * factor, workdir / "heights.tif",
+                            workdir / "confidence.tif", tile=tile, overlap=32, device=device,
+                            memory_limit_gib=memory_limit_gib)
+    except ResourceError as exc:  # name the user's image, not the decimated copy
+        raise ResourceError(f"{exc.problem} (coarse pass at 1/{factor})", ref.image) from None
     return read_nodata_masked(result.heights), factor, result.at_range_limit
 
 

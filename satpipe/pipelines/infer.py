@@ -54,6 +54,7 @@ class InferConfig:
     planes: list[int] | None = None  # override the weights' plane counts
     warp_step: int | None = None
     model: dict[str, Any] = field(default_factory=dict)  # other ModelConfig overrides
+    memory_gib: float = 0.0  # memory a CPU tile may use (0: what is available); bigger tiles are shrunk
     scheduler: str = "serial"  # where reference views run: serial, local[:N] or tcp://HOST:PORT
 
     def validate(self) -> None:
@@ -63,8 +64,8 @@ class InferConfig:
             raise ConfigError(f"tile must be a multiple of {SIZE_MULTIPLE} and at least {2 * SIZE_MULTIPLE}, got {self.tile}")
         if not 0 <= self.overlap < self.tile:
             raise ConfigError(f"overlap must be in [0, tile), got {self.overlap}")
-        if self.source_margin < 0 or self.max_sources < 0 or self.threads < 0:
-            raise ConfigError("source_margin, max_sources and threads must be >= 0")
+        if self.source_margin < 0 or self.max_sources < 0 or self.threads < 0 or self.memory_gib < 0:
+            raise ConfigError("source_margin, max_sources, threads and memory_gib must be >= 0")
         if self.range_prepass < 0 or self.range_prepass == 1:
             raise ConfigError(f"range_prepass must be 0 (off) or a factor >= 2, got {self.range_prepass}")
         from satpipe.pipelines.executor import check_scheduler
@@ -206,7 +207,8 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
         work = out / ".prepass" / task["ref"].id
         try:
             coarse = coarse_pass(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
-                                 config.range_prepass, work, tile=config.tile, device=device)
+                                 config.range_prepass, work, tile=config.tile, device=device,
+                                 memory_limit_gib=config.memory_gib)
         finally:
             remove_tree(work)
     result = infer_view(
@@ -214,7 +216,7 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
         out / paths["confidence"], tile=config.tile, overlap=config.overlap, source_margin=config.source_margin,
         device=device, out_slope=out / paths["slope"] if "slope" in paths else None,
         out_slope_direction=out / paths["slope_direction"] if "slope_direction" in paths else None,
-        coarse=coarse, progress=progress)
+        coarse=coarse, progress=progress, memory_limit_gib=config.memory_gib)
     return describe(result)
 
 
