@@ -193,3 +193,35 @@ def test_range_prepass_narrows_the_search(weights, tmp_path):
     assert wide["search_range_m"] == pytest.approx(1000.0)
     assert narrow["search_range_m"] < 1000.0 and narrow["valid_fraction"] > 0.5
     assert not (tmp_path / "b" / ".prepass").exists()
+
+
+@pytest.mark.filterwarnings("ignore::rasterio.errors.NotGeoreferencedWarning")
+@pytest.mark.parametrize("kind,which", [("nan", "v0"), ("constant", "v0"), ("nodata", "v2"), ("constant", "v1")])
+def test_flat_or_empty_image_gives_one_error_line(scene_dir, weights, tmp_path, kind, which):
+    """An all-NaN, all-nodata or constant reference or source: one line naming the file, exit 1."""
+    import shutil
+
+    folder = tmp_path / "scene"
+    shutil.copytree(scene_dir, folder)
+    path = folder / "images" / f"{which}.tif"
+    with rasterio.open(path) as ds:
+        profile, rpcs = ds.profile, ds.rpcs
+    if kind == "nan":
+        profile.update(dtype="float32")
+        data = np.full((80, 80), np.nan, np.float32)
+    elif kind == "nodata":
+        profile.update(nodata=0)
+        data = np.zeros((80, 80), np.uint16)
+    else:
+        data = np.full((80, 80), 1234, np.uint16)
+    with rasterio.open(path, "w", **profile) as ds:
+        ds.rpcs = rpcs
+        ds.write(data, 1)
+    res = subprocess.run([sys.executable, "-m", "satpipe.cli", "infer", str(folder), "--out", str(tmp_path / "o"),
+                          "--weights", str(weights), "--tile", "48", "--overlap", "16", "--device", "cpu"],
+                         capture_output=True, text=True)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 1 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert f"{which}.tif" in lines[0]
+    assert ("constant image" in lines[0]) if kind == "constant" else ("no valid pixel" in lines[0])
+    assert not (tmp_path / "o" / "scene.json").exists()

@@ -111,6 +111,33 @@ def read_window(ds, x0: int, y0: int, w: int, h: int) -> tuple[np.ndarray, np.nd
     return out, valid
 
 
+def check_matchable(image: Path, strip_rows: int = 256) -> None:
+    """Refuse an image stereo cannot match: no valid pixel (all NaN or nodata), or one constant value.
+
+    Read in strips of `strip_rows` rows, so memory stays at a strip whatever the image size.
+    """
+    count, vmin, vmax = 0, math.inf, -math.inf
+    with open_raster(image) as ds:
+        nodata = ds.nodata
+        for r0 in range(0, ds.height, strip_rows):
+            try:
+                strip = ds.read(1, window=Window(0, r0, ds.width, min(strip_rows, ds.height - r0)))
+            except RasterioIOError:
+                raise InputError("pixels could not be read: file truncated or corrupt?", image) from None
+            strip = strip.astype(np.float64, copy=False)
+            ok = np.isfinite(strip)
+            if nodata is not None and np.isfinite(nodata):
+                ok &= strip != nodata
+            values = strip[ok]
+            if values.size:
+                count += values.size
+                vmin, vmax = min(vmin, float(values.min())), max(vmax, float(values.max()))
+    if count == 0:
+        raise InputError("no valid pixel (all NaN or nodata): there is nothing to match", image)
+    if vmax - vmin <= 1e-6 * max(abs(vmin), abs(vmax), 1.0):
+        raise InputError(f"constant image (every valid pixel is {vmin:g}): there is no texture to match", image)
+
+
 def _round_up(n: int) -> int:
     return int(math.ceil(n / SIZE_MULTIPLE) * SIZE_MULTIPLE)
 

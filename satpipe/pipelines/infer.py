@@ -241,6 +241,12 @@ def run_infer(inputs: Sequence[str | Path], outdir: str | Path, config: InferCon
         raise InputError("a scene needs at least two views for stereo", scene.root)
     device = resolve_device(config.device)
     _, info = _load_model(config, device)  # refuses bad weights before anything is written
+    from satpipe.mvs.inference import check_matchable
+
+    named = {pair.reference for pair in pairs} | {s.id for pair in pairs for s in pair.sources}
+    for view in scene.views:  # an empty or flat image gives one clear error, not NaN heights
+        if view.id in named:
+            check_matchable(view.image)
     out = prepare_output_dir(outdir, overwrite=overwrite)
     save_config(config, out / "config.toml")
     lo, hi = scene.height_range
