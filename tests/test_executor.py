@@ -1,5 +1,7 @@
 """Executors return results in order, whatever the scheduler, and report each task as it ends."""
 
+import os
+
 import pytest
 
 from satpipe.errors import ConfigError
@@ -41,3 +43,14 @@ def test_local_cluster_matches_serial():
         assert make_executor("local:2").map(_square, range(7), on_done=lambda i, r: done.append((i, r))) == \
             [x * x for x in range(7)]
     assert sorted(done) == [(x, x * x) for x in range(7)]
+
+
+def _malloc_trim_threshold(_):
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
+
+
+@pytest.mark.slow
+def test_local_workers_keep_the_adaptive_malloc_threshold():
+    """Dask's nanny sets MALLOC_TRIM_THRESHOLD_ by default; our workers must not have it (slow torch)."""
+    with make_executor("local:1") as ex:
+        assert ex.map(_malloc_trim_threshold, [0]) == [None]

@@ -19,6 +19,8 @@ from satpipe.errors import ConfigError, ResourceError
 
 log = logging.getLogger(__name__)
 
+#: the dask config of the environment a nanny sets before it starts its worker process
+WORKER_ENVIRON = "distributed.nanny.pre-spawn-environ"
 #: executors opened by `shared_executor`, by scheduler spec
 _SHARED: dict[str, "SerialExecutor"] = {}
 
@@ -52,7 +54,11 @@ class DaskExecutor(SerialExecutor):
     """Run tasks on a dask.distributed cluster (a LocalCluster we start, or an address).
 
     Workers of a LocalCluster are processes with one thread each (torch and BLAS also get
-    one thread per worker), so N workers use N cores.
+    one thread per worker), so N workers use N cores. They start without the
+    MALLOC_TRIM_THRESHOLD_ that Dask's nanny sets by default: setting it turns off glibc's
+    adaptive mmap threshold, so every large tensor is a fresh mmap whose pages the kernel
+    zeroes again, which made inference about 1.5-2 times slower on a worker than in this
+    process (docs/scaling.md).
     """
 
     distributed = True
@@ -67,8 +73,11 @@ class DaskExecutor(SerialExecutor):
             if address is None:
                 n = n_workers or max(1, len(os.sched_getaffinity(0)))
                 single = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-                self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                             dashboard_address=None, env=single)
+                import dask
+
+                with dask.config.set({f"{WORKER_ENVIRON}.MALLOC_TRIM_THRESHOLD_": None}):
+                    self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                                 dashboard_address=None, env=single)
                 self._client = Client(self._cluster)
                 self.name = f"local:{n}"
             else:
