@@ -5,6 +5,12 @@ the spread (population standard deviation) always describe the points inside the
 The Gaussian aggregate gives a cell that holds at least one point the weighted mean of the
 points in its neighbourhood of `radius` cells, with weights exp(-d² / 2σ²) from each point
 to the cell centre; cells without points stay empty, so the count and the height agree.
+
+The median and the mean are taken of heights moved to the cell centre (`centre`): a point
+lies anywhere in its cell, and on a slope its height differs from the centre's by the
+slope times its offset. The offsets follow the beat between the views' pixel grids and
+the DSM grid, so without the move a sloped DSM shows that beat as faint stripes (moiré)
+in a hillshade. Each point is moved along the gradient of a first median (or mean) DSM.
 """
 
 from __future__ import annotations
@@ -29,11 +35,14 @@ class CellRasters:
 
 
 def rasterize(grid: DSMGrid, window: GridWindow, x: np.ndarray, y: np.ndarray, z: np.ndarray, *,
-              aggregate: str = "median", gaussian_sigma: float = 0.5, gaussian_radius: int = 1) -> CellRasters:
+              aggregate: str = "median", gaussian_sigma: float = 0.5, gaussian_radius: int = 1,
+              centre: bool = True) -> CellRasters:
     """Aggregate points (x, y, z: (N,) float64, CRS metres) into the cells of `window`.
 
     Points outside the window are ignored. gaussian_sigma is in cells, gaussian_radius in
-    whole cells (the neighbourhood is (2r+1) x (2r+1) cells).
+    whole cells (the neighbourhood is (2r+1) x (2r+1) cells). centre: median and mean of
+    the heights moved to the cell centres (see the module's notes); count and std always
+    describe the points as they are.
     """
     if aggregate not in AGGREGATES:
         raise ConfigError(f"aggregate {aggregate!r} is not one of {', '.join(AGGREGATES)}")
@@ -54,13 +63,15 @@ def rasterize(grid: DSMGrid, window: GridWindow, x: np.ndarray, y: np.ndarray, z
     mean[has] = np.bincount(cell, weights=zi, minlength=n_cells)[has] / count[has]
     dev = zi - mean[cell]
     std[has] = np.sqrt(np.bincount(cell, weights=dev * dev, minlength=n_cells)[has] / count[has])
-    if aggregate == "median":
-        zs = zi[np.lexsort((zi, cell))]  # (M,) heights sorted by cell, then height
-        n = count[has]
-        first = np.cumsum(n) - n  # where each non-empty cell's run starts in zs
-        height[has] = 0.5 * (zs[first + (n - 1) // 2] + zs[first + n // 2])
-    elif aggregate == "mean":
-        height = mean
+    if aggregate in ("median", "mean"):
+        height = _median(zi, cell, count) if aggregate == "median" else mean
+        if centre and zi.size:
+            u = (np.asarray(x, dtype=np.float64)[inside] - grid.x_min) / grid.resolution - window.col0
+            v = (grid.y_max - np.asarray(y, dtype=np.float64)[inside]) / grid.resolution - window.row0
+            zc = zi + _centre_offsets(height.reshape(rows, cols), row, col, u, v)
+            height = (_median(zc, cell, count) if aggregate == "median"
+                      else np.bincount(cell, weights=zc, minlength=n_cells) / np.maximum(count, 1))
+            height[~has] = np.nan
     elif aggregate == "max":
         top = np.full(n_cells, -np.inf)
         np.maximum.at(top, cell, zi)
@@ -70,6 +81,32 @@ def rasterize(grid: DSMGrid, window: GridWindow, x: np.ndarray, y: np.ndarray, z
     shape = (rows, cols)
     return CellRasters(height.reshape(shape).astype(np.float32), count.reshape(shape),
                        std.reshape(shape).astype(np.float32))
+
+
+def _median(z: np.ndarray, cell: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """(n_cells,) median of the heights z (M,) of each cell (NaN where a cell has none)."""
+    out = np.full(count.size, np.nan)
+    has = count > 0
+    zs = z[np.lexsort((z, cell))]  # (M,) heights sorted by cell, then height
+    n = count[has]
+    first = np.cumsum(n) - n  # where each non-empty cell's run starts in zs
+    out[has] = 0.5 * (zs[first + (n - 1) // 2] + zs[first + n // 2])
+    return out
+
+
+def _centre_offsets(height: np.ndarray, row: np.ndarray, col: np.ndarray, u: np.ndarray,
+                    v: np.ndarray) -> np.ndarray:
+    """(M,) height change moving each point from (u, v) to its cell's centre (col + 0.5, row + 0.5).
+
+    height: (rows, cols) a first DSM of the window; its central-difference gradient (per
+    cell) is taken at the point's cell. No move where the gradient is unknown (a hole next
+    to the cell, or a window one cell wide).
+    """
+    if min(height.shape) < 2:
+        return np.zeros(u.shape)
+    d_row, d_col = np.gradient(height)  # metres per cell, NaN next to empty cells
+    move = d_col[row, col] * (col + 0.5 - u) + d_row[row, col] * (row + 0.5 - v)
+    return np.where(np.isfinite(move), move, 0.0)
 
 
 def _gaussian(grid: DSMGrid, window: GridWindow, x, y, z, count, sigma: float, radius: int) -> np.ndarray:
