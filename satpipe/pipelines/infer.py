@@ -46,7 +46,6 @@ class InferConfig:
     overlap: int = 64
     device: Literal["auto", "cpu", "cuda"] = "auto"
     threads: int = 0  # torch CPU threads per inference task (0: torch's default)
-    scheduler: str = "serial"  # where the views run: serial, local[:N], tcp://HOST:PORT
     source_margin: int = 16  # pixels added around each source window
     range_prepass: int = 4  # first infer at 1/N resolution to narrow each tile's height range (0: off)
     max_sources: int = 0  # 0: all the sources pairs.json lists
@@ -71,9 +70,6 @@ class InferConfig:
         from satpipe.pipelines.executor import check_scheduler
 
         check_scheduler(self.scheduler)
-        from satpipe.pipelines.executor import check_scheduler
-
-        check_scheduler(self.scheduler)
 
 
 def _scene_gsd(scene: Scene, view) -> float:
@@ -87,76 +83,6 @@ def _scene_gsd(scene: Scene, view) -> float:
     alt = sum(scene.height_range) / 2
     lon, lat = rpc.localization((view.width - 1) / 2, (view.height - 1) / 2, alt)
     return float(ground_sampling_distance(rpc, lon, lat, alt))
-
-
-@dataclass
-class ViewTask:
-    """One reference view to infer: all a Dask worker needs (no open file, no model)."""
-
-    weights: str | None
-    model_overrides: dict[str, Any]
-    device: str
-    threads: int  # torch CPU threads for this task (0: leave the process's setting)
-    ref: Any  # satpipe.mvs.inference.ViewInput
-    sources: list[Any]
-    height_range: tuple[float, float]
-    gsd: float
-    outputs: dict[str, Path]  # heights, confidence and, with slope maps, slope, slope_direction
-    tile: int
-    overlap: int
-    source_margin: int
-
-
-#: models loaded in this process, by weights file (and its state), overrides and device
-_MODELS: dict[tuple, Any] = {}
-
-
-def _model_key(weights: str | None, overrides: dict[str, Any], device) -> tuple:
-    import json
-    import os
-
-    from satpipe.mvs.weights_file import default_weights_path
-
-    path = Path(weights) if weights is not None else default_weights_path()
-    try:
-        st = os.stat(path)
-        state = (st.st_size, st.st_mtime_ns)
-    except OSError:
-        state = None
-    return str(path.resolve()), state, json.dumps(overrides, sort_keys=True, default=str), str(device)
-
-
-def _load_model(weights: str | None, overrides: dict[str, Any], device):
-    from satpipe.mvs.inference import fuse_batchnorm
-    from satpipe.mvs.weights_file import load_weights
-
-    key = _model_key(weights, overrides, device)
-    if key not in _MODELS:
-        model, info = load_weights(weights, overrides, device)
-        _MODELS[key] = (fuse_batchnorm(model), info)
-    return _MODELS[key]
-
-
-def infer_task(task: ViewTask, progress: Callable[[int, int], None] | None = None):
-    """Infer one reference view (in this process or on a worker); returns its ViewResult."""
-    import torch
-
-    from satpipe.mvs.inference import infer_view
-    from satpipe.mvs.train import resolve_device
-
-    device = resolve_device(task.device)
-    model, _ = _load_model(task.weights, task.model_overrides, device)
-    previous = torch.get_num_threads()
-    if task.threads:
-        torch.set_num_threads(task.threads)
-    try:
-        return infer_view(
-            model, task.ref, task.sources, task.height_range, task.gsd, task.outputs["heights"],
-            task.outputs["confidence"], tile=task.tile, overlap=task.overlap, source_margin=task.source_margin,
-            device=device, out_slope=task.outputs.get("slope"), out_slope_direction=task.outputs.get("slope_direction"),
-            progress=progress)
-    finally:
-        torch.set_num_threads(previous)
 
 
 #: networks already loaded in this process, by (weights, overrides, device)
