@@ -10,7 +10,7 @@ learned, so the shipped weights are used when present and a freshly initialised 
 otherwise. Each configuration runs in its own process (peak RSS is that process's
 ru_maxrss); the time is that of run_infer for one reference view with two sources, without
 interpreter start-up. The component shares come from torch's profiler on one tile.
---memory-model runs single tiles (sizes 256-640, two and three views, two plane sets) in
+--memory-model runs single tiles (sizes 256-1024, two and three views, three plane sets) in
 fresh processes, measures each forward pass's peak RSS above the RSS before it, and fits
 the fixed, per-voxel and per-pixel terms of satpipe.mvs.memory by least squares.
 """
@@ -237,7 +237,7 @@ def memory_model(scene: str, weights: str) -> None:
 
     runs = []
     for tile, views, planes in [(256, 3, [64, 32, 8]), (384, 3, [64, 32, 8]), (512, 3, [64, 32, 8]),
-                                (640, 3, [64, 32, 8]), (512, 2, [64, 32, 8]), (384, 2, [64, 32, 8]),
+                                (1024, 3, [64, 32, 8]), (512, 2, [64, 32, 8]), (384, 2, [64, 32, 8]),
                                 (512, 3, [32, 16, 4]), (384, 3, [96, 48, 16])]:
         cmd = [sys.executable, __file__, "--memory-child", scene, str(tile), str(views), json.dumps(planes), weights]
         res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
