@@ -91,6 +91,7 @@ BENCHMARKS = [
     Benchmark("adjust", "bench/adjust.py"),
     Benchmark("evaluate", "bench/evaluate.py", ("--sizes 1000,3000",)),
     Benchmark("pipeline", "bench/pipeline.py", requires=_has_weights),
+    Benchmark("scaling", "bench/scaling.py", requires=_has_weights),
     Benchmark("ablation", "bench/ablation.py", ("",), requires=_needs_weights_args),
     Benchmark("peers", "bench/peers/run.py", requires=_peers_installed),
 ]
