@@ -24,6 +24,7 @@ from test_fuse_synthetic import make_scene, ray_heights
 SIZE = 128  # pixels of 0.5 m: each image sees about 64 m x 64 m
 SHIFT_PX = 40  # v1 and v2 moved 20 m to either side
 AOI_HALF_M = 40.0
+TERRAIN_HALF_RANGE_M = 6.0
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +39,9 @@ def parted(tmp_path_factory):
         h = ray_heights(rpc, surface, SIZE, SIZE).astype(np.float32)
         write_raster(folder / "heights" / f"{view.id}.tif", h, rpc=rpc, nodata=-9999.0)
         views.append(dataclasses.replace(view, rpc=rpc.to_dict()))
-    save_scene(dataclasses.replace(scene, views=views), folder)
+    # the terrain spans about h0 +- 5 m here; a scene's range is its terrain's with a margin
+    height_range = (surface.h0 - TERRAIN_HALF_RANGE_M, surface.h0 + TERRAIN_HALF_RANGE_M)
+    save_scene(dataclasses.replace(scene, views=views, height_range=height_range), folder)
     return folder, surface
 
 
@@ -101,6 +104,8 @@ def test_completeness_over_the_seen_cells(parted, tmp_path):
     dsm, expected, views = _views_at_truth(tmp_path / "out" / "dsm.tif", folder, surface)
     assert manifest["completeness"] < 0.85  # the whole grid holds cells no two views see
     assert manifest["completeness_seen"] > 0.95
+    # a lower bound: empty cells are counted at the height most views see them at
+    assert manifest["completeness_seen"] <= np.isfinite(dsm)[expected >= 2].mean()
     assert manifest["seen_cells"] == int((views >= 2).sum())
     assert manifest["seen_cells"] >= int((expected >= 2).sum())
     assert load_scene(tmp_path / "out").info["fuse_dsm"]["completeness_seen"] == manifest["completeness_seen"]
@@ -129,13 +134,32 @@ def test_tiling_does_not_change_the_views(parted, tmp_path):
     ((-10.0, 5.0, 3.0, 5.0), True),  # enters it
     ((2.0, 2.0, 3.0, 3.0), True),  # inside
     ((-5.0, -5.0, 20.0, 20.0), True),  # crosses it corner to corner
-    ((-5.0, 3.0, 3.0, -5.0), False),  # passes beside the top-left corner
+    ((-5.0, 3.0, 3.0, -5.0), False),  # passes beside the top-left corner (the image is 10 x 10)
     ((4.0, -3.0, 4.0, -1.0), False),  # vertical, above
     ((4.0, -3.0, 4.0, 1.0), True),  # vertical, entering
     ((float("nan"), 0.0, 1.0, 1.0), False),  # a failed projection
 ])
-def test_segment_meets_image(segment, meets):
-    from satpipe.fusion.coverage import _segment_meets_image
+def test_segment_on_image(segment, meets):
+    from satpipe.fusion.coverage import _segment_on_image
 
     c0, r0, c1, r1 = (np.array([v]) for v in segment)
-    assert bool(_segment_meets_image(c0, r0, c1, r1, 10, 10)[0]) is meets
+    t_lo, t_hi = _segment_on_image(c0, r0, c1, r1, 10, 10)
+    assert bool(t_lo[0] <= t_hi[0]) is meets
+
+
+def test_segment_on_image_gives_the_part_inside():
+    from satpipe.fusion.coverage import _segment_on_image
+
+    # from column -10.5 to 19.5 on row 5: on the image (columns -0.5 .. 9.5) for t in [1/3, 2/3]
+    t_lo, t_hi = _segment_on_image(np.array([-10.5]), np.array([5.0]), np.array([19.5]), np.array([5.0]), 10, 10)
+    np.testing.assert_allclose([t_lo[0], t_hi[0]], [1 / 3, 2 / 3])
+
+
+def test_views_are_counted_at_one_height():
+    from satpipe.fusion.coverage import _most_at_one_height
+
+    # three views, two cells: in the first, views 0 and 1 see the cell at different heights
+    # only, and view 2 never; in the second, all three share t = 0.5
+    t_lo = np.array([[0.0, 0.0], [0.6, 0.4], [np.inf, 0.5]])
+    t_hi = np.array([[0.5, 1.0], [1.0, 0.9], [-np.inf, 0.6]])
+    np.testing.assert_array_equal(_most_at_one_height(t_lo, t_hi), [1, 3])

@@ -42,6 +42,8 @@ class FusionPlan:
     thresholds: ConsistencyThresholds
     work_dir: Path  # where tiles leave their results
     epsg: int | None = None
+    #: the scene's height range (metres): where the terrain of a cell without a height may lie
+    terrain_range: tuple[float, float] | None = None
     _transformer: GroundTransformer | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -151,6 +153,12 @@ def _min_views(config: FuseDsmConfig, n_maps: int) -> int:
     return config.min_views
 
 
+def _terrain_range(scene, hmin: float, hmax: float) -> tuple[float, float]:
+    """The scene's height range (the heights inference searched), else the maps' own range."""
+    lo, hi = (float(v) for v in (scene.height_range or (hmin, hmax)))
+    return (lo, hi) if lo < hi else (hmin, hmax)
+
+
 def tile_margin(config: FuseDsmConfig) -> int:
     """Cells of margin around each tile core that make the core independent of the tiling."""
     margin = margin_for(config.fill_holes)
@@ -191,4 +199,4 @@ def plan_fusion(scene, config: FuseDsmConfig, work_dir: str | Path) -> FusionPla
     log.info("fusing %d height map(s) into a %d x %d DSM at %g m in %s, %d tile(s)", len(maps), grid.width,
              grid.height, resolution, crs.name, len(tiles))
     return FusionPlan(config, maps, list(scene.view_ids), grid, tiles, hmin, hmax, gsd, thresholds,
-                      Path(work_dir), crs.to_epsg(), transformer)
+                      Path(work_dir), crs.to_epsg(), _terrain_range(scene, hmin, hmax), transformer)
