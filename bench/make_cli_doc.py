@@ -70,6 +70,7 @@ WRITES = {
              "with `--slope-maps` `slope/<id>.tif` and `slope_direction/<id>.tif`, `config.toml`, "
              "`scene.json` (last).",
     "fuse-dsm": "OUT/`dsm.tif` (float32, ellipsoidal metres, nodata -9999, UTM), `dsm_count.tif`, `dsm_std.tif`, "
+                "`dsm_views.tif`, "
                 "with `--fill-holes` `dsm_filled_mask.tif`, with `--points` `points.las|laz|ply`, "
                 "`config.toml`, `scene.json` (last); see [outputs.md](outputs.md).",
     "evaluate": "OUT/`metrics.json` (last), `report.md`, `figures/<name>_{error_map,hillshade,histogram,"
