@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from satpipe.fusion.tiles import GridWindow
+from satpipe.geometry.crs import wrap_longitude
 
 #: pieces of the height range an empty cell's projection is followed along (RPCs are
 #: nearly linear in height, so a few straight pieces follow the curve closely)
@@ -75,9 +76,10 @@ def views_seeing(plan, window: GridWindow, height: np.ndarray) -> np.ndarray:
     # per piece of the height range, the part of it where each view sees each empty cell
     t_lo = np.full((HEIGHT_PIECES, len(plan.maps), n_empty), np.inf)  # (pieces, views, K)
     t_hi = np.full((HEIGHT_PIECES, len(plan.maps), n_empty), -np.inf)
+    lon0, lat = plan.transformer.to_lonlat(x, y)  # once: each view only re-wraps the longitudes
     for k, m in enumerate(plan.maps):
         rpc = m.rpc_model()
-        lon, lat = plan.transformer.to_lonlat(x, y, lon_centre=rpc.lon_offset)
+        lon = wrap_longitude(lon0, rpc.lon_offset)
         with np.errstate(invalid="ignore", over="ignore"):
             if has.any():
                 c, r = rpc.projection(lon[has], lat[has], height[has].astype(np.float64))
