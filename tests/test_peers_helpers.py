@@ -22,11 +22,18 @@ PEERS = Path(__file__).resolve().parents[1] / "bench" / "peers"
 
 
 def _load(name: str) -> ModuleType:
-    """bench/peers/<name>.py, imported as peers_<name> so that its plain name clashes with nothing."""
+    """bench/peers/<name>.py, imported as peers_<name> so that its plain name clashes with nothing.
+
+    run.py puts bench/peers on sys.path to import its siblings; the path is restored after.
+    """
     spec = importlib.util.spec_from_file_location(f"peers_{name}", PEERS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
+    saved_path = list(sys.path)
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path[:] = saved_path
     return module
 
 
