@@ -7,18 +7,20 @@ truth cell centre is placed at its true height and projected into every view. Fo
 - by_sources: of the views that image it, those whose own sources (pairs.json) also image
   it, so that inference can give that view a height there (its `covered` mask);
 - heights: views whose height map has a height at the projection (nearest pixel);
-- fused with the run's fuse-dsm settings (the DSM of RUN/fuse-dsm) and again with
-  --min-views 0 (no consistency check), both on the truth's grid.
+- fused again from the run's height maps with the run's fuse-dsm settings (current code),
+  without the consistency check (--min-views 0) and with --fill-holes 4, each put on the
+  truth's grid as `satpipe evaluate` does.
 
 Each missing cell of the run's DSM gets the first cause that explains it: no view images it
 (the truth is larger than what the views see), one view only, no height map there
 (inference), a height map but no point after the consistency check, or none of these.
 Completeness is also given by distance to the truth grid's edge.
 
-    .venv/bin/python bench/fuse_coverage.py RUN [RUN ...] [--truth FILE]
+    .venv/bin/python bench/fuse_coverage.py RUN [RUN ...] [--truth FILE] [--json FILE]
+    .venv/bin/python bench/fuse_coverage.py --from-json FILE    # the tables again from saved figures
 
 RUN is a run folder (RUN/infer/scene.json, RUN/select-views/pairs.json, RUN/fuse-dsm/);
-the truth defaults to the scene's gt/dsm.tif next to RUN's input scene.
+the truth defaults to the run's own (RUN/config.toml, `truth`).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from satpipe.config import from_dict
+from satpipe.evaluation.metrics import compute_metrics
 from satpipe.fusion.config import FuseDsmConfig
 from satpipe.geometry.crs import GroundTransformer
 from satpipe.geometry.rpc import RPCModel
@@ -40,6 +43,9 @@ from satpipe.io.pairs import load_pairs
 from satpipe.io.raster import read_nodata_masked
 from satpipe.io.scene import load_scene
 from satpipe.pipelines.fuse_dsm import run_fuse_dsm
+
+#: fusions compared: (name, FuseDsmConfig changes from the run's own settings)
+VARIANTS = (("run's settings", {}), ("no consistency check", {"min_views": 0}), ("fill holes 4", {"fill_holes": 4}))
 
 #: distance-to-edge bands (cells) of the completeness profile
 EDGE_BANDS = ((0, 10), (10, 20), (20, 40), (40, 80), (80, None))
@@ -65,19 +71,17 @@ def read_truth(path: Path) -> Truth:
 
 
 def on_truth_grid(path: Path, truth: Truth) -> np.ndarray:
-    """(rows, cols) bool: truth cells whose centre falls in a valid cell of the DSM at `path`."""
-    import rasterio
+    """(rows, cols) float64 heights of the DSM at `path` on the truth's grid, NaN where none
+    (satpipe evaluate's own resampling, so the figures match its metrics)."""
+    from rasterio.crs import CRS
 
-    with rasterio.open(path) as ds:
-        valid = ~np.ma.getmaskarray(ds.read(1, masked=True))
-        inv = ~ds.transform
-        c, r = inv * (truth.x, truth.y)
-        c = np.floor(c).astype(np.int64)
-        r = np.floor(r).astype(np.int64)
-        inside = (c >= 0) & (c < ds.width) & (r >= 0) & (r < ds.height)
-        out = np.zeros(truth.heights.shape, bool)
-        out[inside] = valid[r[inside], c[inside]]
-        return out
+    from satpipe.evaluation.dsm import read_dsm
+    from satpipe.evaluation.grid import Grid, resample_heights
+
+    dsm = read_dsm(path)
+    src = Grid(dsm.crs, dsm.transform, dsm.shape)
+    dst = Grid(CRS.from_wkt(truth.crs_wkt), truth.transform, truth.heights.shape)
+    return resample_heights(dsm.heights, src, dst)
 
 
 def view_coverage(run: Path, truth: Truth) -> dict[str, np.ndarray]:
@@ -119,14 +123,14 @@ def view_coverage(run: Path, truth: Truth) -> dict[str, np.ndarray]:
     return out
 
 
-def fused_without_consistency(run: Path, work: Path) -> Path:
-    """The run's fusion again with --min-views 0; returns its dsm.tif."""
+def refused(run: Path, work: Path, **changes) -> tuple[Path, dict]:
+    """The run's fusion again with some settings changed; returns (its dsm.tif, its manifest)."""
     saved = run / "fuse-dsm" / "config.toml"
     values = tomllib.loads(saved.read_text()) if saved.exists() else {}
     config = from_dict(FuseDsmConfig, values)
-    config = dataclasses.replace(config, min_views=0, overwrite=True, points="none", scheduler="serial")
-    run_fuse_dsm(run / "infer", work, config)
-    return work / "dsm.tif"
+    config = dataclasses.replace(config, overwrite=True, points="none", scheduler="serial", **changes)
+    manifest = run_fuse_dsm(run / "infer", work, config)
+    return work / "dsm.tif", manifest
 
 
 def edge_distance(shape: tuple[int, int]) -> np.ndarray:
@@ -143,10 +147,15 @@ def analyse(run: Path, truth_path: Path | None) -> dict:
         truth_path = Path(tomllib.loads((run / "config.toml").read_text())["truth"])
     truth = read_truth(truth_path)
     cover = view_coverage(run, truth)
-    kept = on_truth_grid(run / "fuse-dsm" / "dsm.tif", truth)
-    with tempfile.TemporaryDirectory() as tmp:
-        loose = on_truth_grid(fused_without_consistency(run, Path(tmp) / "fuse"), truth)
     ok = np.isfinite(truth.heights)
+    stereo = ok & (cover["imaged"] >= 2)
+    dsms = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, changes in VARIANTS:
+            path, manifest = refused(run, Path(tmp) / name.replace(" ", "_"), **changes)
+            dsms[name] = (on_truth_grid(path, truth), manifest)
+    kept = np.isfinite(dsms["run's settings"][0])
+    loose = np.isfinite(dsms["no consistency check"][0])
     missing = ok & ~kept
     causes = [
         ("no view images it", cover["imaged"] == 0),
@@ -172,9 +181,16 @@ def analyse(run: Path, truth_path: Path | None) -> dict:
                       100.0 * ((cover["imaged"] >= 2) & band).sum() / max(band.sum(), 1),
                       100.0 * ((cover["imaged"] >= 3) & band).sum() / max(band.sum(), 1)))
     imaged_hist = [int(((cover["imaged"] == n) & ok).sum()) for n in range(4)]
+    variants = []
+    for name, (heights, manifest) in dsms.items():
+        whole = compute_metrics(heights, truth.heights)
+        seen2 = compute_metrics(heights, truth.heights, area=stereo)
+        variants.append({"variant": name, "mae": whole["mae"], "rmse": whole["rmse"], "median": whole["median"],
+                         "completeness": whole["completeness"], "completeness_2_views": seen2["completeness"],
+                         "completeness_seen": 100.0 * manifest["completeness_seen"]})
     return {"run": str(run), "truth": str(truth_path), "cells": int(ok.sum()), "missing": int(missing.sum()),
             "completeness": 100.0 * kept[ok].mean(), "completeness_no_check": 100.0 * loose[ok].mean(),
-            "causes": rows, "bands": bands, "imaged_hist": imaged_hist}
+            "causes": rows, "bands": bands, "imaged_hist": imaged_hist, "variants": variants}
 
 
 def print_report(res: dict) -> None:
@@ -189,17 +205,58 @@ def print_report(res: dict) -> None:
     print("|---|---:|---:|---:|---:|---:|")
     for band, n, c, c0, i2, i3 in res["bands"]:
         print(f"| {band} | {n} | {c:.2f} | {c0:.2f} | {i2:.2f} | {i3:.2f} |")
+    print("\n| fusion | MAE (m) | RMSE (m) | median abs (m) | completeness (%) | where >= 2 views image it (%) "
+          "| completeness_seen (%) |\n|---|---:|---:|---:|---:|---:|---:|")
+    for v in res["variants"]:
+        print(f"| {v['variant']} | {v['mae']:.3f} | {v['rmse']:.3f} | {v['median']:.3f} | {v['completeness']:.2f} "
+              f"| {v['completeness_2_views']:.2f} | {v['completeness_seen']:.2f} |")
+
+
+def scene_name(res: dict) -> str:
+    """The run folder's parent name (e.g. hills_s7_g2.1), else the run folder's name."""
+    run = Path(res["run"])
+    return run.parent.name if run.name == "run" else run.name
+
+
+def print_summary(results: list[dict]) -> None:
+    """One row per run: where the truth's cells are seen, why cells are missing, and the fusions' figures."""
+    print("\n| scene | truth cells | imaged by 0 / 1 / 2 / 3 views (%) | missing (%) | of which: no view, "
+          "one view, consistency check, other (%) |\n|---|---:|---|---:|---|")
+    for res in results:
+        n = res["cells"]
+        hist = " / ".join(f"{100.0 * k / n:.1f}" for k in res["imaged_hist"])
+        causes = dict(res["causes"])
+        other = sum(v for k, v in causes.items() if k not in (
+            "no view images it", "one view images it", "removed by the consistency check"))
+        parts = [causes["no view images it"], causes["one view images it"], causes["removed by the consistency check"],
+                 other]
+        shares = ", ".join(f"{100.0 * k / max(res['missing'], 1):.0f}" for k in parts)
+        print(f"| {scene_name(res)} | {n} | {hist} | {100.0 * res['missing'] / n:.2f} | {shares} |")
+    print("\n| scene | fusion | MAE (m) | RMSE (m) | median abs (m) | completeness (%) "
+          "| where >= 2 views image it (%) | completeness_seen (%) |\n|---|---|---:|---:|---:|---:|---:|---:|")
+    for res in results:
+        for v in res["variants"]:
+            print(f"| {scene_name(res)} | {v['variant']} | {v['mae']:.3f} | {v['rmse']:.3f} | {v['median']:.3f} "
+                  f"| {v['completeness']:.2f} | {v['completeness_2_views']:.2f} | {v['completeness_seen']:.2f} |")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("runs", nargs="*", type=Path)
+    ap.add_argument("--from-json", type=Path, default=None, help="print the tables of a saved --json file")
     ap.add_argument("--truth", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = ap.parse_args(argv)
-    results = [analyse(r, args.truth) for r in args.runs]
+    if args.from_json:
+        results = json.loads(args.from_json.read_text())
+    elif args.runs:
+        results = [analyse(r, args.truth) for r in args.runs]
+    else:
+        ap.error("give run folders or --from-json")
     for res in results:
         print_report(res)
+    if len(results) > 1:
+        print_summary(results)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
