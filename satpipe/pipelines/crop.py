@@ -415,7 +415,8 @@ def _plan_windows(sources: Sequence[SourceView], aoi: AreaOfInterest, hrange: tu
             raise GeometryError(f"the AOI lies outside view {src.id!r} (use --skip-missing to drop it)", src.path)
         coverage = (clipped[2] * clipped[3]) / (wanted[2] * wanted[3])
         if coverage < 1.0:
-            log.warning("view %r covers only %.0f%% of the AOI window", src.id, 100 * coverage)
+            log.warning("view %r covers only %.1f%% of the AOI window (%dx%d of %dx%d px)", src.id,
+                        math.floor(1000 * coverage) / 10, clipped[2], clipped[3], wanted[2], wanted[3])
         planned.append(_Planned(src, clipped, coverage))
     if not planned:
         raise GeometryError("the AOI lies outside every view")
