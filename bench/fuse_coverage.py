@@ -18,6 +18,7 @@ Completeness is also given by distance to the truth grid's edge.
 
     .venv/bin/python bench/fuse_coverage.py RUN [RUN ...] [--truth FILE] [--json FILE]
     .venv/bin/python bench/fuse_coverage.py --from-json FILE    # the tables again from saved figures
+    .venv/bin/python bench/fuse_coverage.py --per-view RUN      # each height map's wrong share, 2 vs 3 views
 
 RUN is a run folder (RUN/infer/scene.json, RUN/select-views/pairs.json, RUN/fuse-dsm/);
 the truth defaults to the run's own (RUN/config.toml, `truth`).
@@ -46,6 +47,9 @@ from satpipe.pipelines.fuse_dsm import run_fuse_dsm
 
 #: fusions compared: (name, FuseDsmConfig changes from the run's own settings)
 VARIANTS = (("run's settings", {}), ("no consistency check", {"min_views": 0}), ("fill holes 4", {"fill_holes": 4}))
+
+#: a height-map height this far from the truth (m) counts as wrong in the per-view table
+WRONG_M = 5.0
 
 #: distance-to-edge bands (cells) of the completeness profile
 EDGE_BANDS = ((0, 10), (10, 20), (20, 40), (40, 80), (80, None))
@@ -121,6 +125,36 @@ def view_coverage(run: Path, truth: Truth) -> dict[str, np.ndarray]:
         full[ok] = flat
         out[name] = full
     return out
+
+
+def per_view_errors(run: Path, truth_path: Path | None) -> list[tuple[str, int, int, float, float]]:
+    """Per view: cells 2 / 3 views image (this one among them), and the share of its height map
+    wrong by more than WRONG_M there: [(view, cells by 2, cells by 3, wrong by 2 (%), wrong by 3 (%))]."""
+    run = run.resolve()
+    truth = read_truth(truth_path or Path(tomllib.loads((run / "config.toml").read_text())["truth"]))
+    scene = load_scene(run / "infer")
+    transformer = GroundTransformer(truth.crs_wkt)
+    ok = np.isfinite(truth.heights)
+    xs, ys, zs = truth.x[ok], truth.y[ok], truth.heights[ok]
+    imaged, error = {}, {}
+    for view in scene.views:
+        rpc = RPCModel.from_dict(view.rpc)
+        lon, lat = transformer.to_lonlat(xs, ys, lon_centre=rpc.lon_offset)
+        c, r = rpc.projection(lon, lat, zs)
+        imaged[view.id] = (c >= -0.5) & (c < view.width - 0.5) & (r >= -0.5) & (r < view.height - 0.5)
+        hm = read_nodata_masked(scene.product_path("heights", view.id))
+        ci = np.clip(np.rint(c).astype(np.int64), 0, view.width - 1)
+        ri = np.clip(np.rint(r).astype(np.int64), 0, view.height - 1)
+        error[view.id] = np.abs(hm[ri, ci] - zs)
+    n = sum(imaged.values())
+    rows = []
+    for vid in imaged:
+        shares = []
+        for k in (2, 3):
+            m = imaged[vid] & (n == k) & np.isfinite(error[vid])
+            shares.append((int(m.sum()), 100.0 * float(np.mean(error[vid][m] > WRONG_M)) if m.any() else float("nan")))
+        rows.append((vid, shares[0][0], shares[1][0], shares[0][1], shares[1][1]))
+    return rows
 
 
 def refused(run: Path, work: Path, **changes) -> tuple[Path, dict]:
@@ -246,7 +280,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--from-json", type=Path, default=None, help="print the tables of a saved --json file")
     ap.add_argument("--truth", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    ap.add_argument("--per-view", action="store_true",
+                    help="only the share of each height map that is wrong where two or three views see the cell")
     args = ap.parse_args(argv)
+    if args.per_view:
+        for run in args.runs:
+            print(f"\n{run}: height maps where two or three views image the cell (wrong: |error| > {WRONG_M:g} m)")
+            print("\n| view | cells, 2 views | cells, 3 views | wrong, 2 views (%) | wrong, 3 views (%) |"
+                  "\n|---|---:|---:|---:|---:|")
+            for vid, n2, n3, w2, w3 in per_view_errors(run, args.truth):
+                print(f"| {vid} | {n2} | {n3} | {w2:.1f} | {w3:.1f} |")
+        return 0
     if args.from_json:
         results = json.loads(args.from_json.read_text())
     elif args.runs:
