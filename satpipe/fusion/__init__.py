@@ -1,1 +1,1 @@
-"""Height maps to a DSM: multi-view consistency, rasterization, hole filling, DSM tiling."""
+"""Height maps to a DSM: multi-view consistency, rasterization, hole filling, views per cell, DSM tiling."""
