@@ -2,6 +2,7 @@
 
 Usage:  .venv/bin/python bench/infer.py [--sizes 1024,4096] [--tiles 256,512,1024] [--threads N]
         .venv/bin/python bench/infer.py --memory-model    # fit the constants of satpipe/mvs/memory.py
+        .venv/bin/python bench/infer.py --tile-cpu        # CPU seconds of one tile (compare checkouts)
 
 The benchmark makes its own scene: three views (nadir, -22 and +22 degrees along track,
 2.5 m GSD) of a textured ground with relief, images rendered by resampling one ground
@@ -13,6 +14,9 @@ interpreter start-up. The component shares come from torch's profiler on one til
 --memory-model runs single tiles (sizes 256-1024, two and three views, three plane sets) in
 fresh processes, measures each forward pass's peak RSS above the RSS before it, and fits
 the fixed, per-voxel and per-pixel terms of satpipe.mvs.memory by least squares.
+--tile-cpu times one 512-pixel tile's forward pass on one thread in CPU seconds (best of two
+after a warm-up), which other jobs on the machine disturb less than wall time; run it in two
+checkouts to compare code versions.
 """
 
 from __future__ import annotations
@@ -260,6 +264,25 @@ def memory_model(scene: str, weights: str) -> None:
               f"| {px / 1e6:.2f} M | {r['bytes'] / MIB:.0f} | {fit / MIB:.0f} | {used / MIB:.0f} |")
 
 
+def tile_cpu(scene: str, weights: str, tile: int = 512) -> None:
+    """Print the CPU seconds of one tile's forward pass (one thread, best of two after a warm-up)."""
+    import torch
+
+    from satpipe.mvs.inference import fuse_batchnorm
+    from satpipe.mvs.weights_file import load_weights
+
+    torch.set_num_threads(1)
+    model = fuse_batchnorm(load_weights(weights)[0])
+    args, (tw, th), _ = tile_inputs(scene, tile, 3)
+    times = []
+    for _ in range(3):
+        t0 = time.process_time()
+        with torch.no_grad():
+            model(*args)
+        times.append(time.process_time() - t0)
+    print(f"one {tw}x{th} tile, 3 views, 1 thread: {min(times[1:]):.2f} s CPU (best of 2 after a warm-up)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="1024,4096")
@@ -268,6 +291,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--workdir", default=None)
     ap.add_argument("--memory-model", action="store_true", help="fit the tile memory model instead")
+    ap.add_argument("--tile-cpu", action="store_true", help="time one tile in CPU seconds instead")
     ap.add_argument("--child", nargs=4, metavar=("SCENE", "TILE", "WEIGHTS", "OUT"), help=argparse.SUPPRESS)
     ap.add_argument("--memory-child", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -282,11 +306,14 @@ def main() -> None:
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench_infer_"))
     weights = weights_file(work)
     sizes = [int(s) for s in args.sizes.split(",")]
-    if args.memory_model:
+    if args.memory_model or args.tile_cpu:
         scene = work / f"scene_{sizes[0]}"
         if not (scene / "scene.json").exists():
             make_scene(scene, sizes[0])
-        memory_model(str(scene), weights)
+        if args.memory_model:
+            memory_model(str(scene), weights)
+        else:
+            tile_cpu(str(scene), weights)
         return
     tiles = [int(t) for t in args.tiles.split(",")]
     rows = []
