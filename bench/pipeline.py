@@ -82,6 +82,12 @@ def stage_times(run_dir: Path) -> dict[str, float]:
     return {s["stage"]: s["seconds"] for s in summary["stages"]}
 
 
+def stage_peaks(run_dir: Path) -> dict[str, float]:
+    """Peak RSS (MB) of the run's process while each stage ran (summary.json)."""
+    summary = json.loads((run_dir / "summary.json").read_text())
+    return {s["stage"]: s["peak_rss_mb"] for s in summary["stages"] if s.get("peak_rss_mb") is not None}
+
+
 def bench_pleiades(out: Path, weights: str | None, scheduler: str) -> None:
     from satpipe.pipelines.demo import find_real_data
 
@@ -106,6 +112,7 @@ def bench_pleiades(out: Path, weights: str | None, scheduler: str) -> None:
     print(f"| MAE / NMAD to S2P (m) | {metrics['mae']:.3f} / {metrics['nmad']:.3f} | |")
     print()
     print("Stage seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()) + "\n")
+    print("Stage peak RSS (MiB): " + ", ".join(f"{k} {v:.0f}" for k, v in stage_peaks(run_dir).items()) + "\n")
 
 
 def _synth_scene(out: Path, size: int) -> Path:
@@ -171,7 +178,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", default=None,
                         help="weights file (default: the shipped weights); copied once, so every run uses the same")
-    parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512], help="synthetic scene sizes (px)")
+    parser.add_argument("--sizes", type=int, nargs="*", default=[256, 512],
+                        help="synthetic scene sizes (px); none: the Pléiades run only")
     parser.add_argument("--skip-real", action="store_true", help="leave out the Pléiades run")
     parser.add_argument("--scheduler", default="serial", help="scheduler of the Pléiades run")
     parser.add_argument("--scaling", action="store_true", help="only the Dask speed-up curve")
@@ -198,7 +206,8 @@ def main() -> None:
         return
     if not args.skip_real:
         bench_pleiades(out, weights, args.scheduler)
-    bench_cost(out, args.sizes, weights)
+    if args.sizes:
+        bench_cost(out, args.sizes, weights)
 
 
 if __name__ == "__main__":

@@ -3,5 +3,6 @@
 One idea per module: features (FPN), warping (RPC lattice warp), cost_volume, regularization
 (3D U-Net), regression (soft-argmin), hypotheses and sipm (stage ranges, slope-guided
 partition), slope, height_correction (HCM), losses, model (assembly), data, train,
-inference (tiling), radiometry, weights_file.
+inference (tiling), radiometry, weights_file, memory (tile sizes that fit), allocator (freed memory
+back to the system).
 """

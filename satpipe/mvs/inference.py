@@ -29,6 +29,7 @@ from satpipe.errors import GeometryError, InputError, ResourceError
 from satpipe.geometry.rpc import RPCModel
 from satpipe.geometry.rpc_torch import TorchRPC
 from satpipe.io.raster import open_raster
+from satpipe.mvs.allocator import release_freed_memory
 from satpipe.mvs.model import SIZE_MULTIPLE, TSSatMVSNet
 from satpipe.mvs.radiometry import normalize_radiometry
 from satpipe.mvs.slope import slope_direction, slope_map
@@ -367,6 +368,8 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
             limit = out["at_limit"][0, 0].cpu().numpy().repeat(4, axis=0).repeat(4, axis=1)[sl]
             n_valid += int(valid.sum())
             n_limit += int((limit & valid).sum())
+            del out  # the tile's tensors: freed before the heap is trimmed
+            release_freed_memory()
             if progress is not None:
                 progress(k + 1, len(tiles))
     total = ref.width * ref.height

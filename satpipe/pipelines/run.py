@@ -28,6 +28,7 @@ from satpipe import __version__
 from satpipe.config import from_dict, load_config, save_config, to_dict
 from satpipe.errors import ConfigError, InputError, ResourceError
 from satpipe.io.atomic import atomic_path, write_json
+from satpipe.mvs.allocator import release_freed_memory
 from satpipe.pipelines.cache import (MANIFEST, StageRecord, hash_file, hash_inputs, invalidate, is_complete, mark_complete,
                                      read_manifest, stage_key)
 
@@ -524,6 +525,7 @@ def _execute(plan: list[PlannedStage], run: RunConfig,
             start = time.perf_counter()
             with _PeakRSS() as rss:
                 figures = _run_stage(stage, upstream, run, tiles)
+            release_freed_memory()  # what the stage freed goes back before the next one starts
             record = StageRecord(stage=stage.name, key=stage.key, seconds=round(time.perf_counter() - start, 3),
                                  peak_rss_mb=rss.peak_mb, figures=figures)
             mark_complete(stage.folder, record)
