@@ -102,27 +102,28 @@ def test_cli_usage_errors(tmp_path):
 def test_init_weights_starts_from_a_weights_file(scenes, tmp_path):
     import dataclasses
 
+    from satpipe.mvs.train import train
+
     start = TSSatMVSNet(ModelConfig(**TINY_MODEL))
     for p in start.parameters():  # a start no random initialisation would give
         torch.nn.init.constant_(p, 0.01)
     path = save_weights(start, tmp_path / "start.pt", {"iterations": 7})
-    captured = {}
+    # a warm-up this long keeps the one step's learning rate near zero: the weights written
+    # after it are those the run started from
+    config = dataclasses.replace(_config(scenes, 1), init_weights=str(path), keep_every=0,
+                                 optim=OptimConfig(halve_every=2, warmup=10**6))
+    losses = []
+    for name, init in (("a", str(path)), ("b", str(path)), ("c", "")):
+        run_train(None, tmp_path / name, dataclasses.replace(config, init_weights=init))
+        losses.append(_losses(tmp_path / name)[0])
+    assert losses[0] == pytest.approx(losses[1], rel=1e-6)  # deterministic from the file
 
-    def first_log(rec):
-        captured.setdefault("loss", rec["loss"])
+    def largest_departure_from_start(run: str) -> float:
+        model, _ = load_weights(tmp_path / run / "weights.pt")
+        return max(float((p - 0.01).abs().max()) for p in model.parameters())
 
-    from satpipe.mvs.train import train
-
-    config = dataclasses.replace(_config(scenes, 1), init_weights=str(path), keep_every=0)
-    (tmp_path / "a").mkdir()
-    train(config, tmp_path / "a", on_log=first_log)
-    again = {}
-    train(config, tmp_path / "b", on_log=lambda rec: again.setdefault("loss", rec["loss"]))
-    fresh = {}
-    train(dataclasses.replace(config, init_weights=""), tmp_path / "c",
-          on_log=lambda rec: fresh.setdefault("loss", rec["loss"]))
-    assert captured["loss"] == pytest.approx(again["loss"], rel=1e-6)
-    assert captured["loss"] != pytest.approx(fresh["loss"], rel=1e-3)
+    assert largest_departure_from_start("a") < 1e-4
+    assert largest_departure_from_start("c") > 0.05  # a fresh start is a random initialisation
     other = save_weights(TSSatMVSNet(ModelConfig(**{**TINY_MODEL, "reg_base": 32})), tmp_path / "other.pt")
     with pytest.raises(InputError, match="another architecture"):
         train(dataclasses.replace(config, init_weights=str(other)), tmp_path / "d")
