@@ -86,6 +86,24 @@ def test_weights_of_another_architecture_are_refused(tmp_path):
     assert info["data"]["scenes"] == ["train/hills_1"] and info["note"] == "x"
 
 
+
+def test_average_weights(tmp_path):
+    from satpipe.mvs.weights_file import average_weights
+
+    files = []
+    for i, value in enumerate((0.01, 0.03)):
+        model = TSSatMVSNet(ModelConfig(**TINY_MODEL))
+        for p in model.parameters():
+            torch.nn.init.constant_(p, value)
+        files.append(save_weights(model, tmp_path / f"w{i}.pt", {"iterations": 10 * (i + 1)}))
+    mean, info = load_weights(average_weights(files, tmp_path / "mean.pt"))
+    assert all(torch.allclose(p, torch.full_like(p, 0.02)) for p in mean.parameters())
+    assert info["averaged"] == [f"{tmp_path.name}/w0.pt", f"{tmp_path.name}/w1.pt"]
+    other = save_weights(TSSatMVSNet(ModelConfig(**{**TINY_MODEL, "reg_base": 32})), tmp_path / "other.pt")
+    with pytest.raises(InputError, match="another architecture"):
+        average_weights([files[0], other], tmp_path / "bad.pt")
+    assert not (tmp_path / "bad.pt").exists()
+
 def test_cli_usage_errors(tmp_path):
     import subprocess
     import sys

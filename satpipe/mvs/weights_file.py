@@ -115,3 +115,27 @@ def export_weights(src: str | os.PathLike, dst: str | os.PathLike, info: dict[st
     if data:
         merged["data"] = data
     return save_weights(model, dst, merged)
+
+
+def average_weights(sources: list[str | os.PathLike], dst: str | os.PathLike,
+                    info: dict[str, Any] | None = None) -> Path:
+    """The mean of several weights files of one architecture (stochastic weight averaging).
+
+    Checkpoints of one run late in training scatter around a minimum (on the synthetic
+    validation scenes their height bias swung between -0.15 and +0.2 m from one checkpoint to
+    the next); their mean sits nearer its centre. Floating-point parameters and buffers
+    (batch-norm statistics included) are averaged; integer buffers are the first file's.
+    """
+    if not sources:
+        raise ConfigError("average_weights needs at least one weights file")
+    loaded = [load_weights(p) for p in sources]
+    model, first_info = loaded[0]
+    for other, _ in loaded[1:]:
+        if other.architecture_hash() != model.architecture_hash():
+            raise InputError("weights of another architecture cannot be averaged with the first file", sources[0])
+    states = [m.state_dict() for m, _ in loaded]
+    mean = {k: (sum(s[k] for s in states) / len(states)) if v.is_floating_point() else v
+            for k, v in states[0].items()}
+    model.load_state_dict(mean)
+    merged = {**first_info, "averaged": ["/".join(Path(p).parts[-2:]) for p in sources], **(info or {})}
+    return save_weights(model, dst, merged)
