@@ -141,37 +141,21 @@ def component_shares(scene: str, tile: int, weights: str, threads: int) -> dict[
     import torch
     from torch.profiler import ProfilerActivity, profile
 
-    from satpipe.geometry.rpc_torch import TorchRPC
-    from satpipe.io.raster import open_raster
     from satpipe.io.scene import load_scene
-    from satpipe.mvs.inference import fuse_batchnorm, plan_tiles, read_window, source_windows
-    from satpipe.mvs.radiometry import normalize_radiometry
+    from satpipe.mvs.inference import fuse_batchnorm
     from satpipe.mvs.weights_file import load_weights
 
     if threads:
         torch.set_num_threads(threads)
     sc = load_scene(scene)
     model = fuse_batchnorm(load_weights(weights)[0])
-    ref, srcs = sc.views[0], sc.views[1:]
-    tiles = plan_tiles(ref.width, ref.height, tile, 64)
-    t = tiles[len(tiles) // 2]
-    lo, hi = sc.height_range
 
     def one_tile():
         t0 = time.time()
-        with open_raster(ref.image) as ds:
-            img, ok = read_window(ds, t.x0, t.y0, t.w, t.h)
-        images, rpcs = [normalize_radiometry(img, ok)], [ref.rpc_model().cropped(t.x0, t.y0)]
-        for s in srcs:
-            (x0, y0, w, h), = source_windows(ref.rpc_model(), s.rpc_model(), [t], [(lo, hi)], 16)
-            with open_raster(s.image) as ds:
-                simg, sok = read_window(ds, x0, y0, w, h)
-            images.append(normalize_radiometry(simg, sok))
-            rpcs.append(s.rpc_model().cropped(x0, y0))
+        (images, rpcs, height_range, gsd, _), _, _ = tile_inputs(scene, tile, len(sc.views), middle=True)
         io_s = time.time() - t0
         with torch.no_grad():
-            model([torch.from_numpy(i)[None, None] for i in images], [TorchRPC.from_models(r) for r in rpcs],
-                  torch.tensor([[lo, hi]], dtype=torch.float64), torch.tensor([sc.gsd], dtype=torch.float64))
+            model(images, rpcs, height_range, gsd)
         return io_s
 
     one_tile()  # warm-up: kernels are built for the shapes
@@ -186,8 +170,8 @@ def component_shares(scene: str, tile: int, weights: str, threads: int) -> dict[
     return {k: v / total for k, v in shares.items()}
 
 
-def tile_inputs(scene: str, tile: int, views: int):
-    """The model's inputs for the first tile of `tile` pixels with `views` views, and the windows' pixels."""
+def tile_inputs(scene: str, tile: int, views: int, middle: bool = False):
+    """The model's inputs for the first (or the middle) tile of `tile` pixels with `views` views, and the windows' pixels."""
     import torch
 
     from satpipe.geometry.rpc_torch import TorchRPC
@@ -198,7 +182,8 @@ def tile_inputs(scene: str, tile: int, views: int):
 
     sc = load_scene(scene)
     ref, srcs = sc.views[0], sc.views[1:views]
-    t = plan_tiles(ref.width, ref.height, tile, 64)[0]
+    tiles = plan_tiles(ref.width, ref.height, tile, 64)
+    t = tiles[len(tiles) // 2] if middle else tiles[0]
     lo, hi = sc.height_range
     with open_raster(ref.image) as ds:
         img, ok = read_window(ds, t.x0, t.y0, t.w, t.h)
