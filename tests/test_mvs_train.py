@@ -138,7 +138,7 @@ def test_init_weights_starts_from_a_weights_file(scenes, tmp_path):
 
     def largest_departure_from_start(run: str) -> float:
         model, _ = load_weights(tmp_path / run / "weights.pt")
-        return max(float((p - 0.01).abs().max()) for p in model.parameters())
+        return max(float((p.detach() - 0.01).abs().max()) for p in model.parameters())
 
     assert largest_departure_from_start("a") < 1e-4
     assert largest_departure_from_start("c") > 0.05  # a fresh start is a random initialisation
