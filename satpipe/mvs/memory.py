@@ -19,10 +19,11 @@ SCALES = (4, 2, 1)
 MIB = 1 << 20
 
 #: fitted by `bench/infer.py --memory-model` over 8 tiles of 256-1024 px, 2-3 views, three
-#: plane sets (the fit within 10 % of every measured peak; docs/benchmarks.md, "## infer")
-BYTES_PER_VOXEL = 166.0
-BYTES_PER_PIXEL = 178.0
-FIXED_BYTES = 110.0 * MIB
+#: plane sets, after the forward pass began freeing each stage's volume (the fit within 7 % of
+#: every measured peak; docs/benchmarks.md, "## infer")
+BYTES_PER_VOXEL = 154.0
+BYTES_PER_PIXEL = 115.0
+FIXED_BYTES = 56.0 * MIB
 SAFETY = 1.25
 #: tiles are not shrunk below this side (smaller tiles are mostly overlap)
 MIN_TILE = 128
