@@ -125,15 +125,19 @@ def _synth_scene(out: Path, size: int) -> Path:
     return folder
 
 
-def _synthetic_run(out: Path, size: int, weights: str | None, scheduler: str, tag: str) -> tuple[dict, Path]:
-    scene = _synth_scene(out, size)
-    run_dir = out / f"run_{size}_{tag}"
+def measured_scene_run(scene: Path, run_dir: Path, scheduler: str, weights: str | None) -> dict:
+    """A fresh, uncached, measured `satpipe run` of a synthetic scene against its own truth."""
     shutil.rmtree(run_dir, ignore_errors=True)
     args = ["run", "--scene", str(scene), "--truth", str(scene / "gt" / "dsm.tif"), "--out", str(run_dir),
             "--scheduler", scheduler]
     if weights:
         args += ["--weights", weights]
-    return measured_run(args), run_dir
+    return measured_run(args)
+
+
+def _synthetic_run(out: Path, size: int, weights: str | None, scheduler: str, tag: str) -> tuple[dict, Path]:
+    run_dir = out / f"run_{size}_{tag}"
+    return measured_scene_run(_synth_scene(out, size), run_dir, scheduler, weights), run_dir
 
 
 def bench_cost(out: Path, sizes: list[int], weights: str | None) -> None:

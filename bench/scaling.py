@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import REPO, measured_run, stage_times
+from pipeline import REPO, measured_scene_run, stage_times
 
 
 @dataclass(frozen=True)
@@ -67,12 +67,7 @@ def make_scene(spec: SceneSpec, folder: Path) -> Path:
 def run_with(scheduler: str, scene: Path, out: Path, weights: str | None) -> SchedulerRun:
     """A fresh, uncached `satpipe run` of the scene on one scheduler."""
     run_dir = out / f"run_{scheduler.replace(':', '')}"
-    shutil.rmtree(run_dir, ignore_errors=True)
-    args = ["run", "--scene", str(scene), "--truth", str(scene / "gt" / "dsm.tif"), "--out", str(run_dir),
-            "--scheduler", scheduler]
-    if weights:
-        args += ["--weights", weights]
-    m = measured_run(args)
+    m = measured_scene_run(scene, run_dir, scheduler, weights)
     return SchedulerRun(scheduler, m["wall_s"], m["tree_peak_mb"], stage_times(run_dir), run_dir / "dsm.tif")
 
 
