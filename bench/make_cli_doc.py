@@ -184,6 +184,9 @@ EXAMPLES = [
     Example("evaluate", "On the estimate's own grid, only where fuse-dsm found points.",
             f"satpipe evaluate fuse-dsm/dsm.tif {TRUTH} --grid estimate --mask fuse-dsm/dsm_count.tif "
             "--out evaluate-masked"),
+    Example("evaluate", "Only where at least two views see the ground (stereo's reach; completeness there).",
+            f"satpipe evaluate fuse-dsm/dsm.tif {TRUTH} --mask fuse-dsm/dsm_views.tif --mask-min 2 "
+            "--out evaluate-seen"),
     Example("run", "Crop to evaluate in one command, each stage in its own folder under `run/`.",
             f"satpipe run {VIEWS} {AOI} --truth {TRUTH} --out run"),
     Example("run", "What a rerun would do: every stage cached.", "satpipe run run/config.toml --dry-run"),

@@ -221,6 +221,8 @@ def fuse_dsm_cmd(scene, outdir, heights_dir, resolution, crs, aggregate, fill_ho
 @click.option("--max-shift", type=float, default=None, help="Registration search half-width in grid cells (default 10).")
 @click.option("--mask", type=click.Path(dir_okay=False), default=None,
               help="Raster: evaluate only where it is non-zero.")
+@click.option("--mask-min", type=float, default=None,
+              help="With --mask: evaluate where the mask is >= this value (e.g. 2 with dsm_views.tif).")
 @click.option("--thresholds", default=None, metavar="T1,T2,...", help="Error thresholds in metres (default 1,2.5,7.5).")
 @click.option("--grid", type=click.Choice(["truth", "estimate"]), default=None,
               help="Compare on the truth's grid (truth, default) or on each estimate's grid.")
@@ -228,13 +230,15 @@ def fuse_dsm_cmd(scene, outdir, heights_dir, resolution, crs, aggregate, fill_ho
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing result.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file with evaluate options (command-line flags win).")
-def evaluate_cmd(dsms, truth, outdir, align, max_shift, mask, thresholds, grid, names, overwrite,
+def evaluate_cmd(dsms, truth, outdir, align, max_shift, mask, mask_min, thresholds, grid, names, overwrite,
                  config_file) -> None:
     """Compare DSMs with a reference DSM: MAE, RMSE, thresholds, completeness."""
     from satpipe.config import load_config
     from satpipe.errors import ConfigError
     from satpipe.pipelines.evaluate import EvaluateConfig, EvaluateInputs, run_evaluate
 
+    if mask_min is not None and mask is None:
+        raise ConfigError("--mask-min needs --mask")
     if truth is None:
         if len(dsms) != 2:
             raise ConfigError("give DSM GT, or several DSMs with --gt GT")
@@ -243,7 +247,7 @@ def evaluate_cmd(dsms, truth, outdir, align, max_shift, mask, thresholds, grid, 
         levels = None if thresholds is None else [float(t) for t in thresholds.split(",") if t.strip()]
     except ValueError:
         raise ConfigError(f"--thresholds must be numbers separated by commas, got {thresholds!r}") from None
-    overrides = dict(thresholds=levels, grid=grid, align=align, max_shift=max_shift,
+    overrides = dict(thresholds=levels, grid=grid, align=align, max_shift=max_shift, mask_min=mask_min,
                      overwrite=overwrite)
     config = load_config(EvaluateConfig, config_file, overrides)
     inputs = EvaluateInputs(estimates=list(dsms), truth=truth, mask=mask,

@@ -172,6 +172,27 @@ def test_stage_with_mask_file(tmp_path):
     assert result["bias"] == pytest.approx(0.5)
 
 
+def test_mask_min_turns_a_view_count_into_a_mask(tmp_path, satpipe_cli):
+    # a dsm_views-like count raster: cells seen by fewer than two views are left out
+    truth = write_dsm(tmp_path / "truth.tif", TRUTH)
+    est = write_dsm(tmp_path / "est.tif", ESTIMATE)
+    views = np.array([[3, 2, 1], [2, 3, 0]], dtype=np.uint8)
+    views_path = write_raster(tmp_path / "views.tif", views, crs=UTM31, transform=ORIGIN)
+    seen = run_evaluate(EvaluateInputs([est], truth, mask=views_path), tmp_path / "a",
+                        EvaluateConfig(mask_min=2))
+    # truth-valid cells seen twice or more: (0,0) (0,1) (1,0); the estimate has all three
+    assert seen["n_cells"] == 3 and seen["completeness"] == pytest.approx(100.0)
+    assert seen["bias"] == pytest.approx(0.5) and seen["mask_min"] == 2
+    nonzero = run_evaluate(EvaluateInputs([est], truth, mask=views_path), tmp_path / "b", EvaluateConfig())
+    assert nonzero["n_cells"] == 4 and nonzero["completeness"] == pytest.approx(100.0)
+    cli = satpipe_cli("evaluate", est, truth, "--mask", views_path, "--mask-min", "3", "--out", tmp_path / "c")
+    assert cli.returncode == 0, cli.stderr
+    assert json.loads((tmp_path / "c" / "metrics.json").read_text())["n_cells"] == 1
+    bad = satpipe_cli("evaluate", est, truth, "--mask-min", "2", "--out", tmp_path / "d")
+    assert bad.returncode != 0 and "--mask-min needs --mask" in bad.stderr
+    assert not (tmp_path / "d").exists()
+
+
 def test_estimate_grid_and_different_extent(tmp_path):
     # the estimate covers only the left half of the truth, on a grid offset by half a cell
     yy, xx = np.mgrid[0:20, 0:20].astype(float)

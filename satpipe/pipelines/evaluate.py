@@ -51,6 +51,7 @@ class EvaluateConfig:
     align: bool = False  # register each estimate horizontally (and in Z) before the metrics
     max_shift: float = 10.0  # registration search half-width, in cells of the evaluation grid
     clip_percentile: float = 98.0  # error map and histogram limits: this percentile of |Δ|
+    mask_min: float | None = None  # with a mask: evaluate cells where it is >= this (default: non-zero)
     overwrite: bool = False
 
     def validate(self) -> None:
@@ -65,6 +66,8 @@ class EvaluateConfig:
             raise ConfigError(f"--max-shift must be in (0, 1000] cells, got {self.max_shift}")
         if not 50.0 <= self.clip_percentile <= 100.0:
             raise ConfigError(f"clip_percentile must be in [50, 100], got {self.clip_percentile}")
+        if self.mask_min is not None and not math.isfinite(self.mask_min):
+            raise ConfigError(f"--mask-min must be a finite number, got {self.mask_min}")
 
 
 @dataclass
@@ -124,13 +127,17 @@ def _grid(d: Dsm) -> Grid:
     return Grid(d.crs, d.transform, d.shape)
 
 
-def _read_mask(path: Path, grid: Grid) -> np.ndarray:
-    """The mask on `grid`: True where the mask file is non-zero and not nodata."""
+def _read_mask(path: Path, grid: Grid, minimum: float | None = None) -> np.ndarray:
+    """The mask on `grid`: True where the mask file is non-zero (or >= `minimum`) and not nodata.
+
+    A threshold turns a count raster into a mask: fuse-dsm's dsm_views.tif with minimum 2
+    keeps the cells at least two views see, where stereo can give a height at all.
+    """
     with open_raster(path) as ds:
         values = ds.read(1)
         nodata = ds.nodata
         crs, transform = ds.crs, ds.transform
-    keep = np.isfinite(values) & (values != 0)
+    keep = np.isfinite(values) & (values != 0 if minimum is None else values >= minimum)
     if nodata is not None and not (isinstance(nodata, float) and math.isnan(nodata)):
         keep &= values != nodata
     if crs is None:
@@ -184,7 +191,7 @@ def _evaluate_one(estimate: Dsm, truth: Dsm, name: str, mask_path: Path | None,
     h, w = grid.shape
     est_on = est_padded[pad:pad + h, pad:pad + w]
     truth_on = resample_heights(truth.heights, truth_grid, grid)
-    area = None if mask_path is None else _read_mask(mask_path, grid)
+    area = None if mask_path is None else _read_mask(mask_path, grid, config.mask_min)
     if not np.isfinite(est_on).any() and not (config.align and np.isfinite(est_padded).any()):
         raise GeometryError(f"estimate has no valid cell on the evaluation grid (over the truth {truth.path})",
                             estimate.path)
@@ -228,7 +235,7 @@ def _apply_registration(reg: Registration, estimate: Dsm, truth: Dsm, grid: Grid
         return est, truth_on, area
     moved = _translated(grid, reg.col, reg.row)
     truth_moved = resample_heights(truth.heights, _grid(truth), moved)
-    area_moved = None if mask_path is None else _read_mask(mask_path, moved)
+    area_moved = None if mask_path is None else _read_mask(mask_path, moved, config.mask_min)
     return resample_heights(estimate.heights, _grid(estimate), grid), truth_moved, area_moved
 
 
@@ -317,6 +324,7 @@ def run_evaluate(inputs: EvaluateInputs, outdir: str | Path, config: EvaluateCon
     manifest: dict[str, Any] = {
         "schema": SCHEMA, "version": SCHEMA_VERSION, "satpipe": __version__,
         "truth": str(truth.path), "mask": None if inputs.mask is None else str(inputs.mask),
+        "mask_min": None if inputs.mask is None else config.mask_min,
         "grid": config.grid, "aligned": config.align, "thresholds": list(config.thresholds),
         "conventions": {
             "delta": "estimate − truth (metres)",
