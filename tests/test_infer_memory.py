@@ -60,3 +60,38 @@ def test_infer_refuses_a_tile_that_cannot_fit(scene_and_weights, tmp_path):
     assert res.returncode == 1 and "Traceback" not in res.stderr
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "64-pixel tile needs about" in lines[0] and "MiB are available" in lines[0]
+
+
+_STRIP_READ = """
+import sys
+import numpy as np
+from satpipe.io.raster import limited_gdal_cache, write_raster
+from satpipe.mvs.inference import check_matchable
+
+def rss_mib():
+    return int(open("/proc/self/status").read().split("VmRSS:")[1].split()[0]) / 1024
+
+path = sys.argv[1]
+write_raster(path, np.random.default_rng(0).random((4096, 4096), dtype=np.float32))  # 64 MiB
+before = rss_mib()
+if sys.argv[2] == "capped":
+    with limited_gdal_cache(8):
+        check_matchable(path)
+else:
+    check_matchable(path)
+print(rss_mib() - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads VmRSS from /proc")
+def test_capped_gdal_cache_keeps_a_whole_image_read_flat(tmp_path):
+    # check_matchable reads every pixel of every view; GDAL's default cache (5 % of RAM)
+    # would keep all of an image's blocks, so memory would grow with the image size
+    def growth(mode):
+        run = subprocess.run([sys.executable, "-c", _STRIP_READ, str(tmp_path / f"{mode}.tif"), mode],
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr
+        return float(run.stdout.split()[-1])
+
+    capped, default = growth("capped"), growth("default")
+    assert capped < 24 < default, (capped, default)

@@ -19,8 +19,9 @@ import numpy as np
 
 from satpipe.errors import GeometryError
 from satpipe.fusion.fuse_tile import STAT_KEYS, TileReport
-from satpipe.io.dsm import StagedRaster, limited_gdal_cache
+from satpipe.io.dsm import StagedRaster
 from satpipe.io.pointcloud import PointWriter
+from satpipe.io.raster import limited_gdal_cache
 
 log = logging.getLogger(__name__)
 

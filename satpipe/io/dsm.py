@@ -27,16 +27,6 @@ from satpipe.io.atomic import atomic_path
 COG_BLOCK = 256
 #: overviews stop once their larger side is at most this many cells
 SMALLEST_OVERVIEW = 128
-#: GDAL block cache while DSM rasters are open (MiB): GDAL's default, 5 % of the RAM, would
-#: let the cache of the open staging files grow with the DSM
-GDAL_CACHE_MB = 64
-
-
-def limited_gdal_cache():
-    """A rasterio.Env capping GDAL's block cache, so writing a large DSM keeps memory flat."""
-    return rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB)
-
-
 def overview_count(width: int, height: int) -> int:
     """Number of overview levels (each halves the size): at least one, until the larger side <= 128."""
     side = max(int(width), int(height))

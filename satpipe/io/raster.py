@@ -20,6 +20,17 @@ from satpipe.errors import InputError
 from satpipe.io.atomic import atomic_path
 
 
+#: GDAL block cache (MiB) while a stage streams rasters window by window. GDAL's default,
+#: 5 % of the RAM, keeps every block read or written until the cache is full, so a stage
+#: that reads whole images in strips would grow with the image size.
+GDAL_CACHE_MB = 64
+
+
+def limited_gdal_cache(mb: int = GDAL_CACHE_MB):
+    """A rasterio.Env capping GDAL's block cache, so streaming a large raster keeps memory flat."""
+    return rasterio.Env(GDAL_CACHEMAX=mb)
+
+
 def open_raster(path: str | os.PathLike):
     """Open a raster for reading, turning every failure into one InputError naming the file."""
     path = Path(path)

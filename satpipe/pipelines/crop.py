@@ -42,13 +42,12 @@ from satpipe.geometry.footprint import (
 from satpipe.geometry.rpc import RPCModel
 from satpipe.io import rpc_formats
 from satpipe.io.atomic import atomic_path, prepare_output_dir, write_json, write_text
-from satpipe.io.raster import open_raster
+from satpipe.io.raster import limited_gdal_cache, open_raster
 from satpipe.io.scene import SCENE_FILE, Scene, View, save_scene
 
 log = logging.getLogger(__name__)
 
 TILES_FILE = "tiles.json"
-_GDAL_CACHE_MB = 64  # GDAL block cache while copying: keeps peak memory independent of image size
 #: ellipsoidal heights (m) of the Earth's surface, with room to spare; a range beyond is a unit or typing error
 EARTH_HEIGHTS = (-1000.0, 10000.0)
 
@@ -291,7 +290,7 @@ def dem_height_range(dem: str | Path, ring, margin: float, block_rows: int = 512
     from rasterio.warp import transform as warp_transform
 
     dem = Path(dem)
-    with rasterio.Env(GDAL_CACHEMAX=_GDAL_CACHE_MB), open_raster(dem) as ds:
+    with limited_gdal_cache(), open_raster(dem) as ds:
         if ds.crs is None:
             raise InputError("DEM has no CRS: it must be a georeferenced GeoTIFF", dem)
         outline = densify_ring(ring, 16)
@@ -357,7 +356,7 @@ def copy_window(src: Path, window: Window, dst: Path, rpc: RPCModel, tags: dict[
     Native dtype and band count, nodata kept, no geotransform; written atomically.
     """
     x0, y0, w, h = window
-    with rasterio.Env(GDAL_CACHEMAX=_GDAL_CACHE_MB), open_raster(src) as ds:
+    with limited_gdal_cache(), open_raster(src) as ds:
         tiled = w * h > 1 << 22
         profile: dict[str, Any] = dict(driver="GTiff", width=w, height=h, count=ds.count, dtype=ds.dtypes[0])
         if ds.nodata is not None:

@@ -26,6 +26,7 @@ from satpipe.config import save_config
 from satpipe.errors import ConfigError, GeometryError, InputError
 from satpipe.io.atomic import prepare_output_dir
 from satpipe.io.pairs import all_pairs, load_pairs
+from satpipe.io.raster import limited_gdal_cache
 from satpipe.io.scene import Scene, load_scene, save_scene
 
 log = logging.getLogger(__name__)
@@ -126,23 +127,24 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
         torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
     model, _ = _load_model(config, device)
-    out = Path(task["out"])
-    paths = task["paths"]
-    coarse = None
-    if config.range_prepass:
-        work = out / ".prepass" / task["ref"].id
-        try:
-            coarse = coarse_pass(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
-                                 config.range_prepass, work, tile=config.tile, device=device,
-                                 memory_limit_gib=config.memory_gib)
-        finally:
-            remove_tree(work)
-    result = infer_view(
-        model, task["ref"], task["sources"], task["height_range"], task["gsd"], out / paths["heights"],
-        out / paths["confidence"], tile=config.tile, overlap=config.overlap, source_margin=config.source_margin,
-        device=device, out_slope=out / paths["slope"] if "slope" in paths else None,
-        out_slope_direction=out / paths["slope_direction"] if "slope_direction" in paths else None,
-        coarse=coarse, progress=progress, memory_limit_gib=config.memory_gib)
+    with limited_gdal_cache():  # the tiles' windows and outputs, not whole images, in GDAL's cache
+        out = Path(task["out"])
+        paths = task["paths"]
+        coarse = None
+        if config.range_prepass:
+            work = out / ".prepass" / task["ref"].id
+            try:
+                coarse = coarse_pass(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
+                                     config.range_prepass, work, tile=config.tile, device=device,
+                                     memory_limit_gib=config.memory_gib)
+            finally:
+                remove_tree(work)
+        result = infer_view(
+            model, task["ref"], task["sources"], task["height_range"], task["gsd"], out / paths["heights"],
+            out / paths["confidence"], tile=config.tile, overlap=config.overlap, source_margin=config.source_margin,
+            device=device, out_slope=out / paths["slope"] if "slope" in paths else None,
+            out_slope_direction=out / paths["slope_direction"] if "slope_direction" in paths else None,
+            coarse=coarse, progress=progress, memory_limit_gib=config.memory_gib)
     return describe(result)
 
 
@@ -170,9 +172,10 @@ def run_infer(inputs: Sequence[str | Path], outdir: str | Path, config: InferCon
     from satpipe.mvs.inference import check_matchable
 
     named = {pair.reference for pair in pairs} | {s.id for pair in pairs for s in pair.sources}
-    for view in scene.views:  # an empty or flat image gives one clear error, not NaN heights
-        if view.id in named:
-            check_matchable(view.image)
+    with limited_gdal_cache():
+        for view in scene.views:  # an empty or flat image gives one clear error, not NaN heights
+            if view.id in named:
+                check_matchable(view.image)
     out = prepare_output_dir(outdir, overwrite=overwrite)
     save_config(config, out / "config.toml")
     lo, hi = scene.height_range
