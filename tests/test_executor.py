@@ -54,3 +54,25 @@ def test_local_workers_keep_the_adaptive_malloc_threshold():
     """Dask's nanny sets MALLOC_TRIM_THRESHOLD_ by default; our workers must not have it (slow torch)."""
     with make_executor("local:1") as ex:
         assert ex.map(_malloc_trim_threshold, [0]) == [None]
+
+
+def _tile_memory(_):
+    from satpipe.mvs.memory import available_bytes, dask_worker_headroom
+
+    return dask_worker_headroom(), available_bytes()
+
+
+@pytest.mark.slow
+def test_tile_memory_on_a_worker_is_capped_by_its_limit():
+    """Workers share the machine: a tile plans within its worker's memory limit, not the machine's."""
+    from dask.distributed import Client, LocalCluster
+
+    from satpipe.mvs.memory import dask_worker_headroom
+
+    assert dask_worker_headroom() is None  # not on a worker
+    limit = 600 * 2**20
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit=limit,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        headroom, available = client.submit(_tile_memory, 0, pure=False).result()
+    assert 0 < headroom < 0.95 * limit
+    assert available == pytest.approx(headroom, rel=0.2) and available < limit

@@ -78,8 +78,43 @@ def fit_tile(tile: int, needed, available_bytes: float, multiple: int = 16, path
 
 
 def available_bytes(limit_gib: float = 0.0) -> float:
-    """Memory a tile may use: what the system has available now, capped by `limit_gib` when > 0."""
+    """Memory a tile may use: what the system has available now, capped by `limit_gib` when > 0.
+
+    On a Dask worker with a memory limit it is also capped by what the worker may still
+    take before its nanny stops it: the workers of one machine share its memory, so the
+    machine's free memory alone would let each of them plan for all of it.
+    """
     import psutil
 
     avail = float(psutil.virtual_memory().available)
+    headroom = dask_worker_headroom()
+    if headroom is not None:
+        avail = min(avail, headroom)
     return min(avail, limit_gib * (1 << 30)) if limit_gib > 0 else avail
+
+
+def dask_worker_headroom() -> float | None:
+    """Bytes this Dask worker may still use (its limit times the terminate fraction, less its RSS).
+
+    None outside a worker, or for a worker without a memory limit.
+    """
+    import sys
+
+    if "distributed" not in sys.modules:  # never a worker, and no import cost
+        return None
+    from distributed import get_worker
+
+    try:
+        worker = get_worker()
+    except ValueError:
+        return None
+    manager = getattr(worker, "memory_manager", None)
+    limit = getattr(manager, "memory_limit", None)
+    if not limit:
+        return None
+    import dask
+    import psutil
+
+    fraction = dask.config.get("distributed.worker.memory.terminate", 0.95) or 1.0  # False: never stopped
+
+    return max(0.0, float(limit) * fraction - float(psutil.Process().memory_info().rss))
