@@ -8,7 +8,7 @@ Test scenes are rendered by `satpipe synth` with seeds and conditions no trainin
 uses (seeds 9000 + i, every terrain preset, a steeper 24-degree fore/aft pitch, a low
 sun); they are cached in the work folder. Each variant infers the nadir view of every test
 scene with its two sources; heights are compared with the scene's exact ground truth
-(gt/heights) over pixels where both exist: MAE, RMSE and the shares within 2.5 m and 7.5 m,
+(gt/heights) over pixels where both exist: MAE, RMSE, the shares within 2.5 m and 7.5 m and the median,
 pooled over all scenes (and MAE per preset).
 
 --pleiades: the first real check, on the shared Pleiades triplet (reference img_02, sources
@@ -58,6 +58,7 @@ def test_scenes(work: Path, n: int, size: int) -> list[Path]:
 
 def metrics(errors: np.ndarray) -> dict[str, float]:
     return {"mae": float(errors.mean()), "rmse": float(np.sqrt((errors ** 2).mean())),
+            "median": float(np.median(errors)),
             "lt_2_5m": float((errors < 2.5).mean() * 100), "lt_7_5m": float((errors < 7.5).mean() * 100),
             "pixels": int(errors.size)}
 
@@ -186,12 +187,12 @@ def main() -> None:
                 print(f"{name}: {json.dumps(results[name])}", file=sys.stderr)
         print(f"{len(scenes)} held-out synthetic scenes of {args.size}x{args.size} px (seeds 9000-{9000 + len(scenes) - 1},"
               f" pitch 24 deg), nadir view as reference, errors against the exact truth\n")
-        print("| method | SIPM | HCM | L_s | MAE (m) | RMSE (m) | <2.5 m (%) | <7.5 m (%) |")
-        print("|---|---|---|---|---|---|---|---|")
+        print("| method | SIPM | HCM | L_s | MAE (m) | RMSE (m) | <2.5 m (%) | <7.5 m (%) | median (m) |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for name, r in results.items():
             s = ["yes" if x else "-" for x in SWITCHES[name]]
             print(f"| {LABELS[name]} | {s[0]} | {s[1]} | {s[2]} | {r['mae']:.3f} | {r['rmse']:.3f} | "
-                  f"{r['lt_2_5m']:.1f} | {r['lt_7_5m']:.1f} |")
+                  f"{r['lt_2_5m']:.1f} | {r['lt_7_5m']:.1f} | {r['median']:.3f} |")
         print("\nMAE (m) per terrain preset:\n")
         print("| method | " + " | ".join(PRESETS) + " |")
         print("|---|" + "---|" * len(PRESETS))
