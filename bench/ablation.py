@@ -9,7 +9,9 @@ uses (seeds 9000 + i, every terrain preset, a steeper 24-degree fore/aft pitch, 
 sun); they are cached in the work folder. Each variant infers the nadir view of every test
 scene with its two sources; heights are compared with the scene's exact ground truth
 (gt/heights) over pixels where both exist: MAE, RMSE, the shares within 2.5 m and 7.5 m and the median,
-pooled over all scenes (and MAE per preset).
+pooled over all scenes (and MAE per preset), then split into the pixels whose true ground
+point every source sees and the others (occluded in a source, or outside it), because the
+few hidden pixels carry most of the MAE.
 
 --pleiades: the first real check, on the shared Pleiades triplet (reference img_02, sources
 img_01 and img_03, heights 50-330 m): the reference view's heights are localized, projected
@@ -63,13 +65,41 @@ def metrics(errors: np.ndarray) -> dict[str, float]:
             "pixels": int(errors.size)}
 
 
+def seen_by_every_source(scene, ref, gsd: float) -> np.ndarray:
+    """(H, W) bool: reference pixels whose true ground point every source view sees.
+
+    The point at the reference's true height is projected into each source; the source sees
+    it when the source's own true height there (bilinear) is within 2 GSD of it: a nearer
+    surface in front of it (a gorge wall, a building) has another height, and a point
+    outside the source image is not seen either.
+    """
+    from scipy.ndimage import map_coordinates
+
+    from satpipe.io.raster import read_nodata_masked
+
+    h_ref = read_nodata_masked(scene.product_path("gt_heights", ref.id)).astype(np.float64)
+    rows, cols = np.mgrid[0:h_ref.shape[0], 0:h_ref.shape[1]].astype(np.float64)
+    ok = np.isfinite(h_ref)
+    seen = ok.copy()
+    lon, lat = ref.rpc_model().localization(cols[ok], rows[ok], h_ref[ok])
+    for src in scene.views:
+        if src.id == ref.id:
+            continue
+        h_src = read_nodata_masked(scene.product_path("gt_heights", src.id)).astype(np.float64)
+        c, r = src.rpc_model().projection(lon, lat, h_ref[ok])
+        inside = (c >= 0) & (r >= 0) & (c <= h_src.shape[1] - 1) & (r <= h_src.shape[0] - 1)
+        there = map_coordinates(np.nan_to_num(h_src, nan=-1e9), [r, c], order=1, mode="nearest")
+        seen[ok] &= inside & (np.abs(there - h_ref[ok]) <= 2 * gsd)
+    return seen
+
+
 def evaluate_variant(weights: str, scenes: list[Path], work: Path, name: str, tile: int) -> dict:
     from satpipe.io.pairs import Pair, Source, save_pairs
     from satpipe.io.raster import read_nodata_masked
     from satpipe.io.scene import load_scene
     from satpipe.pipelines.infer import InferConfig, run_infer
 
-    pooled, per_preset = [], {}
+    pooled, per_preset, pooled_seen, pooled_hidden = [], {}, [], []
     t0 = time.time()
     for folder in scenes:
         scene = load_scene(folder)
@@ -85,8 +115,13 @@ def evaluate_variant(weights: str, scenes: list[Path], work: Path, name: str, ti
         err = np.abs(h - gt)[ok].astype(np.float64)
         pooled.append(err)
         per_preset.setdefault(folder.name.split("_")[0], []).append(err)
+        seen = seen_by_every_source(scene, ref, float(ref.gsd or scene.gsd))[ok]
+        pooled_seen.append(err[seen])
+        pooled_hidden.append(err[~seen])
     result = metrics(np.concatenate(pooled))
     result["per_preset_mae"] = {k: float(np.concatenate(v).mean()) for k, v in per_preset.items()}
+    result["seen"] = metrics(np.concatenate(pooled_seen))
+    result["hidden"] = metrics(np.concatenate(pooled_hidden))
     result["seconds"] = time.time() - t0
     return result
 
@@ -193,6 +228,15 @@ def main() -> None:
             s = ["yes" if x else "-" for x in SWITCHES[name]]
             print(f"| {LABELS[name]} | {s[0]} | {s[1]} | {s[2]} | {r['mae']:.3f} | {r['rmse']:.3f} | "
                   f"{r['lt_2_5m']:.1f} | {r['lt_7_5m']:.1f} | {r['median']:.3f} |")
+        print("\nThe same, split by whether every source sees the pixel's true ground point (2 GSD test "
+              "on the sources' true heights); hidden: occluded in or outside a source:\n")
+        print("| method | seen: MAE (m) | seen: RMSE (m) | seen: <2.5 m (%) | seen: median (m) | hidden: MAE (m) "
+              "| hidden pixels (%) |")
+        print("|---|---|---|---|---|---|---|")
+        for name, r in results.items():
+            a, b = r["seen"], r["hidden"]
+            print(f"| {name} | {a['mae']:.3f} | {a['rmse']:.3f} | {a['lt_2_5m']:.1f} | {a['median']:.3f} | "
+                  f"{b['mae']:.3f} | {100 * b['pixels'] / (a['pixels'] + b['pixels']):.1f} |")
         print("\nMAE (m) per terrain preset:\n")
         print("| method | " + " | ".join(PRESETS) + " |")
         print("|---|" + "---|" * len(PRESETS))
