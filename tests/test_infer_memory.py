@@ -64,21 +64,18 @@ def test_infer_refuses_a_tile_that_cannot_fit(scene_and_weights, tmp_path):
 
 _STRIP_READ = """
 import sys
-import numpy as np
-from satpipe.io.raster import limited_gdal_cache, write_raster
+from satpipe.io.raster import limited_gdal_cache
 from satpipe.mvs.inference import check_matchable
 
 def rss_mib():
     return int(open("/proc/self/status").read().split("VmRSS:")[1].split()[0]) / 1024
 
-path = sys.argv[1]
-write_raster(path, np.random.default_rng(0).random((4096, 4096), dtype=np.float32))  # 64 MiB
 before = rss_mib()
 if sys.argv[2] == "capped":
     with limited_gdal_cache(8):
-        check_matchable(path)
+        check_matchable(sys.argv[1])
 else:
-    check_matchable(path)
+    check_matchable(sys.argv[1])
 print(rss_mib() - before)
 """
 
@@ -86,9 +83,16 @@ print(rss_mib() - before)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads VmRSS from /proc")
 def test_capped_gdal_cache_keeps_a_whole_image_read_flat(tmp_path):
     # check_matchable reads every pixel of every view; GDAL's default cache (5 % of RAM)
-    # would keep all of an image's blocks, so memory would grow with the image size
+    # would keep all of an image's blocks, so memory would grow with the image size.
+    # The image is written here, so the reading processes start with a clean heap.
+    import numpy as np
+
+    from satpipe.io.raster import write_raster
+
+    image = write_raster(tmp_path / "big.tif", np.random.default_rng(0).random((4096, 4096), dtype=np.float32))
+
     def growth(mode):
-        run = subprocess.run([sys.executable, "-c", _STRIP_READ, str(tmp_path / f"{mode}.tif"), mode],
+        run = subprocess.run([sys.executable, "-c", _STRIP_READ, str(image), mode],
                              capture_output=True, text=True, timeout=120)
         assert run.returncode == 0, run.stderr
         return float(run.stdout.split()[-1])
