@@ -2,7 +2,7 @@
 
 Usage:
   .venv/bin/python bench/ablation.py --weights baseline=RUN/weights.pt sipm=... hcm=... full=... \
-      [--scenes N] [--size PX] [--workdir DIR] [--pleiades]
+      [--scenes N] [--size PX] [--workdir DIR] [--sipm-sides] [--pleiades]
 
 Test scenes are rendered by `satpipe synth` with seeds and conditions no training run
 uses (seeds 9000 + i, every terrain preset, a steeper 24-degree fore/aft pitch, a low
@@ -12,6 +12,9 @@ scene with its two sources; heights are compared with the scene's exact ground t
 pooled over all scenes (and MAE per preset), then split into the pixels whose true ground
 point every source sees and the others (occluded in a source, or outside it), because the
 few hidden pixels carry most of the MAE.
+
+--sipm-sides: for the sipm and full variants, where SIPM puts its planes against where the
+truth lies (a probe around the model's refined_hypotheses; see sipm_sides).
 
 --pleiades: the first real check, on the shared Pleiades triplet (reference img_02, sources
 img_01 and img_03, heights 50-330 m): the reference view's heights are localized, projected
@@ -126,6 +129,65 @@ def evaluate_variant(weights: str, scenes: list[Path], work: Path, name: str, ti
     return result
 
 
+def sipm_sides(weights: str, scenes: list[Path], work: Path, name: str, tile: int) -> dict[int, dict[str, float]]:
+    """Whether SIPM gives most of a stage's planes to the side of H where the truth lies.
+
+    Runs inference with a probe around the model's `refined_hypotheses` that records each
+    refined stage's centre H (the previous stage's heights, upsampled), half-range r and
+    upper plane count; the truth (block means of gt/heights on the stage's grid) is then
+    compared with them. Per stage (2, 3), pooled over the scenes: the share of pixels with
+    a split of more than 3:1, the share of those whose truth lies on the plane-rich side
+    (50 % would be a coin toss), and the share of all pixels whose truth lies inside H +- r.
+    Only the main pass's calls are kept (the coarse pre-pass comes first).
+    """
+    import torch
+
+    import satpipe.mvs.model as model_module
+    from satpipe.io.pairs import Pair, Source, save_pairs
+    from satpipe.io.raster import read_nodata_masked
+    from satpipe.io.scene import load_scene
+    from satpipe.mvs.sipm import plane_split
+    from satpipe.mvs.slope import slope_extrema
+    from satpipe.pipelines.infer import InferConfig, run_infer
+
+    calls = []
+    original = model_module.refined_hypotheses
+
+    def probe(center, sigma, lo, hi, gsd, planes, *, sipm, range_scale, floor_gsd):
+        cap = ((hi - lo) / 2).view(-1, 1, 1, 1)
+        radius = torch.minimum(torch.clamp(range_scale * sigma, min=0.0).maximum(floor_gsd * gsd.view(-1, 1, 1, 1)),
+                               cap)
+        n_up = plane_split(*slope_extrema(center), planes)
+        calls.append((center[0, 0].numpy().copy(), radius[0, 0].numpy().copy(), n_up[0, 0].numpy() / planes))
+        return original(center, sigma, lo, hi, gsd, planes, sipm=sipm, range_scale=range_scale, floor_gsd=floor_gsd)
+
+    sums = {2: np.zeros(4), 3: np.zeros(4)}  # valid pixels, asymmetric, asymmetric and right, inside range
+    model_module.refined_hypotheses = probe
+    try:
+        for folder in scenes:
+            scene = load_scene(folder)
+            ref = min(scene.views, key=lambda v: v.satellite_zenith or 0.0)
+            pairs = save_pairs([Pair(ref.id, [Source(v.id) for v in scene.views if v.id != ref.id])],
+                               work / "pairs" / f"{folder.name}.json")
+            calls.clear()
+            run_infer([folder], work / "sipm_sides" / name, InferConfig(weights=weights, pairs=str(pairs), tile=tile),
+                      overwrite=True)
+            gt = read_nodata_masked(scene.product_path("gt_heights", ref.id)).astype(np.float64)
+            for stage, (center, radius, up_frac) in zip((2, 3), calls[-2:]):
+                h, w = center.shape
+                f = gt.shape[0] // h
+                truth = gt[:h * f, :w * f].reshape(h, f, w, f).mean(axis=(1, 3))  # (h, w)
+                ok = np.isfinite(truth)
+                rich_up, rich_down = (up_frac > 0.75) & ok, (up_frac < 0.25) & ok
+                right = (rich_up & (truth > center)) | (rich_down & (truth < center))
+                sums[stage] += [ok.sum(), (rich_up | rich_down).sum(), right.sum(),
+                                (ok & (np.abs(truth - center) <= radius)).sum()]
+    finally:
+        model_module.refined_hypotheses = original
+    return {stage: {"asymmetric_pct": 100 * v[1] / v[0], "rich_side_right_pct": 100 * v[2] / max(v[1], 1),
+                    "inside_range_pct": 100 * v[3] / v[0]} for stage, v in sums.items()}
+
+
 def pleiades_check(weights: str, work: Path, tile: int, data_root: Path, reuse: bool = False) -> dict:
     """Heights of img_02 (with img_01, img_03) against s2p's expected triplet DSM.
 
@@ -205,6 +267,8 @@ def main() -> None:
     ap.add_argument("--tile", type=int, default=512)
     ap.add_argument("--workdir", default=None)
     ap.add_argument("--pleiades", action="store_true")
+    ap.add_argument("--sipm-sides", action="store_true",
+                    help="also check where SIPM puts its planes against the truth (sipm and full variants)")
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data"), help="the shared data folder")
     ap.add_argument("--reuse", action="store_true", help="reuse the Pleiades heights of an earlier run")
     args = ap.parse_args()
@@ -242,6 +306,17 @@ def main() -> None:
         print("|---|" + "---|" * len(PRESETS))
         for name, r in results.items():
             print(f"| {name} | " + " | ".join(f"{r['per_preset_mae'].get(p, float('nan')):.2f}" for p in PRESETS) + " |")
+    if args.sipm_sides:
+        scenes = test_scenes(work, args.scenes, args.size)
+        print("\nSIPM's split against the truth (stage centre H from the previous stage; rich side: the side "
+              "of H with more than 3/4 of the planes):\n")
+        print("| method | stage | pixels split > 3:1 (%) | truth on the rich side (%) | truth inside H +- r (%) |")
+        print("|---|---|---|---|---|")
+        for name in ("sipm", "full"):
+            if name in variants:
+                for stage, r in sipm_sides(variants[name], scenes, work, name, args.tile).items():
+                    print(f"| {name} | {stage} | {r['asymmetric_pct']:.1f} | {r['rich_side_right_pct']:.1f} | "
+                          f"{r['inside_range_pct']:.1f} |")
     if args.pleiades:
         weights = variants.get("full")  # None: the shipped weights
         r = pleiades_check(weights, work, args.tile, Path(args.data), args.reuse)
