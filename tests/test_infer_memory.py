@@ -62,40 +62,26 @@ def test_infer_refuses_a_tile_that_cannot_fit(scene_and_weights, tmp_path):
     assert len(lines) == 1 and "64-pixel tile needs about" in lines[0] and "MiB are available" in lines[0]
 
 
-_STRIP_READ = """
-import sys
-from satpipe.io.raster import limited_gdal_cache
-from satpipe.mvs.inference import check_matchable
+def test_infer_reads_every_image_with_a_capped_gdal_cache(scene_and_weights, tmp_path, monkeypatch):
+    """The image check, the coarse pass and the tiles read under GDAL_CACHEMAX = GDAL_CACHE_MB.
 
-def rss_mib():
-    return int(open("/proc/self/status").read().split("VmRSS:")[1].split()[0]) / 1024
+    GDAL's default cache (5 % of the RAM) keeps every block read until it is full, so the
+    views read in full would make peak memory grow with the image size (docs/benchmarks.md,
+    infer run 4: 1.10-1.12x for 16x the pixels before the cap, 1.02x after).
+    """
+    import rasterio.env
 
-before = rss_mib()
-if sys.argv[2] == "capped":
-    with limited_gdal_cache(8):
-        check_matchable(sys.argv[1])
-else:
-    check_matchable(sys.argv[1])
-print(rss_mib() - before)
-"""
+    import satpipe.mvs.inference as inference
+    from satpipe.io.raster import GDAL_CACHE_MB
 
+    seen = []
+    original = inference.open_raster
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads VmRSS from /proc")
-def test_capped_gdal_cache_keeps_a_whole_image_read_flat(tmp_path):
-    # check_matchable reads every pixel of every view; GDAL's default cache (5 % of RAM)
-    # would keep all of an image's blocks, so memory would grow with the image size.
-    # The image is written here, so the reading processes start with a clean heap.
-    import numpy as np
+    def recording_open(path):
+        seen.append(rasterio.env.getenv().get("GDAL_CACHEMAX") if rasterio.env.hasenv() else None)
+        return original(path)
 
-    from satpipe.io.raster import write_raster
-
-    image = write_raster(tmp_path / "big.tif", np.random.default_rng(0).random((4096, 4096), dtype=np.float32))
-
-    def growth(mode):
-        run = subprocess.run([sys.executable, "-c", _STRIP_READ, str(image), mode],
-                             capture_output=True, text=True, timeout=120)
-        assert run.returncode == 0, run.stderr
-        return float(run.stdout.split()[-1])
-
-    capped, default = growth("capped"), growth("default")
-    assert capped < 24 < default, (capped, default)
+    monkeypatch.setattr(inference, "open_raster", recording_open)
+    folder, weights = scene_and_weights
+    run_infer([folder], tmp_path / "o", InferConfig(weights=str(weights), tile=64, overlap=16, device="cpu"))
+    assert len(seen) >= 3 and all(v == GDAL_CACHE_MB for v in seen), seen
