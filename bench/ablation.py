@@ -96,19 +96,26 @@ def seen_by_every_source(scene, ref, gsd: float) -> np.ndarray:
     return seen
 
 
-def evaluate_variant(weights: str, scenes: list[Path], work: Path, name: str, tile: int) -> dict:
+def nadir_reference(folder: Path, work: Path):
+    """(scene, its most nadir view, pairs file: that view with every other as source)."""
     from satpipe.io.pairs import Pair, Source, save_pairs
-    from satpipe.io.raster import read_nodata_masked
     from satpipe.io.scene import load_scene
+
+    scene = load_scene(folder)
+    ref = min(scene.views, key=lambda v: v.satellite_zenith or 0.0)
+    pairs = save_pairs([Pair(ref.id, [Source(v.id) for v in scene.views if v.id != ref.id])],
+                       work / "pairs" / f"{folder.name}.json")
+    return scene, ref, pairs
+
+
+def evaluate_variant(weights: str, scenes: list[Path], work: Path, name: str, tile: int) -> dict:
+    from satpipe.io.raster import read_nodata_masked
     from satpipe.pipelines.infer import InferConfig, run_infer
 
     pooled, per_preset, pooled_seen, pooled_hidden = [], {}, [], []
     t0 = time.time()
     for folder in scenes:
-        scene = load_scene(folder)
-        ref = min(scene.views, key=lambda v: v.satellite_zenith or 0.0)
-        pairs = save_pairs([Pair(ref.id, [Source(v.id) for v in scene.views if v.id != ref.id])],
-                           work / "pairs" / f"{folder.name}.json")
+        scene, ref, pairs = nadir_reference(folder, work)
         out = work / "infer" / name / folder.name
         res = run_infer([folder], out, InferConfig(weights=weights, pairs=str(pairs), tile=tile, device="auto"),
                         overwrite=True)
@@ -140,12 +147,9 @@ def sipm_sides(weights: str, scenes: list[Path], work: Path, name: str, tile: in
     (50 % would be a coin toss), and the share of all pixels whose truth lies inside H +- r.
     Only the main pass's calls are kept (the coarse pre-pass comes first).
     """
-    import torch
-
     import satpipe.mvs.model as model_module
-    from satpipe.io.pairs import Pair, Source, save_pairs
     from satpipe.io.raster import read_nodata_masked
-    from satpipe.io.scene import load_scene
+    from satpipe.mvs.hypotheses import stage_radius
     from satpipe.mvs.sipm import plane_split
     from satpipe.mvs.slope import slope_extrema
     from satpipe.pipelines.infer import InferConfig, run_infer
@@ -154,9 +158,7 @@ def sipm_sides(weights: str, scenes: list[Path], work: Path, name: str, tile: in
     original = model_module.refined_hypotheses
 
     def probe(center, sigma, lo, hi, gsd, planes, *, sipm, range_scale, floor_gsd):
-        cap = ((hi - lo) / 2).view(-1, 1, 1, 1)
-        radius = torch.minimum(torch.clamp(range_scale * sigma, min=0.0).maximum(floor_gsd * gsd.view(-1, 1, 1, 1)),
-                               cap)
+        radius = stage_radius(sigma, lo, hi, gsd, range_scale, floor_gsd)
         n_up = plane_split(*slope_extrema(center), planes)
         calls.append((center[0, 0].numpy().copy(), radius[0, 0].numpy().copy(), n_up[0, 0].numpy() / planes))
         return original(center, sigma, lo, hi, gsd, planes, sipm=sipm, range_scale=range_scale, floor_gsd=floor_gsd)
@@ -165,10 +167,7 @@ def sipm_sides(weights: str, scenes: list[Path], work: Path, name: str, tile: in
     model_module.refined_hypotheses = probe
     try:
         for folder in scenes:
-            scene = load_scene(folder)
-            ref = min(scene.views, key=lambda v: v.satellite_zenith or 0.0)
-            pairs = save_pairs([Pair(ref.id, [Source(v.id) for v in scene.views if v.id != ref.id])],
-                               work / "pairs" / f"{folder.name}.json")
+            scene, ref, pairs = nadir_reference(folder, work)
             calls.clear()
             run_infer([folder], work / "sipm_sides" / name, InferConfig(weights=weights, pairs=str(pairs), tile=tile),
                       overwrite=True)

@@ -27,6 +27,8 @@ from satpipe.io.atomic import atomic_path
 COG_BLOCK = 256
 #: overviews stop once their larger side is at most this many cells
 SMALLEST_OVERVIEW = 128
+
+
 def overview_count(width: int, height: int) -> int:
     """Number of overview levels (each halves the size): at least one, until the larger side <= 128."""
     side = max(int(width), int(height))

@@ -25,13 +25,18 @@ def first_stage_hypotheses(lo: torch.Tensor, hi: torch.Tensor, planes: int, h: i
     return (lo.view(-1, 1, 1, 1) + (m + 0.5) * step).expand(-1, -1, h, w)
 
 
+def stage_radius(sigma: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, gsd: torch.Tensor, range_scale: float,
+                 floor_gsd: float) -> torch.Tensor:
+    """Half-range r (B, 1, h, w) metres: range_scale * sigma, at least floor_gsd GSDs, at most half the range."""
+    cap = ((hi - lo) / 2).view(-1, 1, 1, 1)
+    return torch.minimum(torch.clamp(range_scale * sigma, min=0.0).maximum(floor_gsd * gsd.view(-1, 1, 1, 1)), cap)
+
+
 def refined_hypotheses(center: torch.Tensor, sigma: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
                        gsd: torch.Tensor, planes: int, *, sipm: bool, range_scale: float,
                        floor_gsd: float) -> torch.Tensor:
     """Hypotheses (B, M, h, w) float64 metres around centre H (B, 1, h, w) metres, sigma in metres."""
-    g = gsd.view(-1, 1, 1, 1)
-    cap = ((hi - lo) / 2).view(-1, 1, 1, 1)
-    radius = torch.minimum(torch.clamp(range_scale * sigma, min=0.0).maximum(floor_gsd * g), cap)
+    radius = stage_radius(sigma, lo, hi, gsd, range_scale, floor_gsd)
     if sipm:
         s_max, s_min = slope_extrema(center)
         hyp = partition_hypotheses(center, radius, plane_split(s_max, s_min, planes), planes)

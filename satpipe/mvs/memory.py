@@ -116,5 +116,4 @@ def dask_worker_headroom() -> float | None:
     import psutil
 
     fraction = dask.config.get("distributed.worker.memory.terminate", 0.95) or 1.0  # False: never stopped
-
     return max(0.0, float(limit) * fraction - float(psutil.Process().memory_info().rss))
