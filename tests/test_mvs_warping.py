@@ -90,6 +90,7 @@ def test_source_mask_and_unseen_voxels_are_neutral():
     mask[..., :, size // 2:] = 0.0  # the source's right half is beyond its image
     truth = torch.from_numpy(ref_h)[None, :, :, None]
     _, valid_all = warp_features(torch.from_numpy(src_img)[None, None], field, truth)
+    valid_all = torch.ones(1, 1, *truth.shape[1:]) if valid_all is None else valid_all
     warped, valid = warp_features(torch.from_numpy(src_img)[None, None], field, truth, mask)
     assert valid.sum() < 0.7 * valid_all.sum() and (warped[valid.expand_as(warped) == 0] == 0).all()
     heights = torch.from_numpy(ref_h)[None, None] + torch.tensor([-8.0, 0.0, 8.0], dtype=F64).view(1, -1, 1, 1)
@@ -141,3 +142,32 @@ def test_blocked_inplace_cost_volume_matches_the_autograd_path(monkeypatch):
     assert fast.is_contiguous(memory_format=torch.channels_last_3d)
     assert torch.equal(fast_covered, covered)
     assert torch.allclose(fast, expected.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_float32_field_and_the_all_inside_shortcut():
+    size = 96
+    ref, src = _pair(size)
+    src_img, _ = render(src, size)
+    tr, ts = TorchRPC.from_models(ref), TorchRPC.from_models(src)
+    (field,) = build_warp_fields(tr, [ts], [(size, size)], size // 4, size // 4, 4, torch.tensor([800.0], dtype=F64),
+                                 torch.tensor([1200.0], dtype=F64))
+    heights = torch.rand(1, size // 4, size // 4, 3, dtype=F64) * 400 + 800
+    # float32 coefficients move the sampling positions by far less than 1e-3 px
+    col64, row64 = field.coords(heights, (size, size))
+    col32, row32 = field.to(torch.float32).coords(heights, (size, size))
+    assert max((col32 - col64).abs().max().item(), (row32 - row64).abs().max().item()) < 1e-3
+    # the central quarter's hypotheses all land inside the source: no validity mask comes back
+    feat = torch.from_numpy(src_img)[None, None]
+    inner = 1000.0 + 20.0 * torch.rand(1, 8, 8, 3, dtype=F64)
+    inner_field = field.to(torch.float32)
+    inner_field.coef = inner_field.coef[:, :, 8:16, 8:16]
+    warped, valid = warp_features(feat, inner_field, inner)
+    assert valid is None and warped.abs().sum() > 0
+    # one NaN height brings the mask back, with that voxel unseen and zero
+    inner = inner.clone()
+    inner[0, 3, 4, 1] = float("nan")
+    warped_nan, valid = warp_features(feat, inner_field, inner)
+    assert valid is not None and valid[0, 0, 3, 4, 1] == 0 and valid.sum() == valid.numel() - 1
+    assert warped_nan[0, :, 3, 4, 1].abs().sum() == 0
+    keep = valid.expand_as(warped) > 0
+    assert torch.equal(warped_nan[keep], warped[keep])

@@ -47,6 +47,7 @@ def variance_cost_volume(ref_feat: torch.Tensor, src_feats: list[torch.Tensor], 
     masks = src_masks or [None] * len(src_feats)
     # channels-last sources: the 4 corners' channels grid_sample reads lie together in memory
     src_feats = [f.contiguous(memory_format=torch.channels_last) for f in src_feats]
+    fields = [f.to(ref_feat.dtype) for f in fields]
     for m0 in range(0, M, chunk):
         mc = min(chunk, M - m0)
         rows = max(1, BLOCK_VOXELS // (B * w * mc)) if inplace else h
@@ -65,26 +66,33 @@ def variance_cost_volume(ref_feat: torch.Tensor, src_feats: list[torch.Tensor], 
 
 def _block_variance(ref: torch.Tensor, ref_sq: torch.Tensor, src_feats: list[torch.Tensor],
                     fields: list[WarpField], hyp: torch.Tensor, masks: list[torch.Tensor | None],
-                    out: torch.Tensor, block: tuple[slice, ...], inplace: bool) -> torch.Tensor:
-    """Write the variance of one block into out[block]; return its view counts (B, 1, hb, w, mc).
+                    out: torch.Tensor, block: tuple[slice, ...], inplace: bool) -> torch.Tensor | int:
+    """Write the variance of one block into out[block]; return its view counts.
 
     ref, ref_sq: (B, C, hb, w, 1) reference features and their squares; hyp: (B, hb, w, mc).
+    The counts are (B, 1, hb, w, mc), or an int where every view sees the whole block.
     """
-    total = total_sq = count = None
+    total = total_sq = None
+    whole = 1  # the reference and the sources that see every voxel of the block
+    partial = None  # (B, 1, hb, w, mc): how many of the other sources see each voxel
     for feat, field, mask in zip(src_feats, fields, masks):
-        warped, valid = warp_features(feat, field, hyp, mask)  # (B, C, hb, w, mc), (B, 1, hb, w, mc)
+        warped, valid = warp_features(feat, field, hyp, mask)  # (B, C, hb, w, mc), (B, 1, hb, w, mc) or None
         if total is None:
             total_sq = torch.addcmul(ref_sq, warped, warped)
             total = warped.add_(ref) if inplace else warped + ref
-            count = valid.add_(1.0) if inplace else valid + 1.0
         elif inplace:
             total.add_(warped)
             total_sq.addcmul_(warped, warped)
-            count.add_(valid)
         else:
             total = total + warped
             total_sq = total_sq + warped * warped
-            count = count + valid
+        if valid is None:
+            whole += 1
+        elif partial is None:
+            partial = valid
+        else:
+            partial = partial.add_(valid) if inplace else partial + valid
+    count = whole if partial is None else (partial.add_(whole) if inplace else partial + whole)
     if inplace:
         mean = total.div_(count)
         out[block] = total_sq.div_(count).sub_(mean.mul_(mean))  # a transposing copy: the fast kernel

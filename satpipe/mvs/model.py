@@ -121,8 +121,9 @@ class TSSatMVSNet(nn.Module):
         src_sizes = [tuple(img.shape[-2:]) for img in images[1:]]
         src_masks = [[None] * 3 for _ in images[1:]]
         if masks is not None:  # per source and stage: the mask averaged onto the stage's grid
-            src_masks = [[None] * 3 if m is None else [F.avg_pool2d(m.to(images[0].dtype), f) if f > 1
-                                                       else m.to(images[0].dtype) for f in SCALES]
+            # (none where the window is all image: the warping then skips its sampling)
+            src_masks = [[None] * 3 if m is None or bool(m.all()) else
+                         [F.avg_pool2d(m.to(images[0].dtype), f) if f > 1 else m.to(images[0].dtype) for f in SCALES]
                          for m in masks[1:]]
         with record_function("rpc_lattice"):
             lattices = build_warp_lattices(rpcs[0], rpcs[1:], src_sizes, H, W, lo - pad, hi + pad,

@@ -14,6 +14,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from satpipe.mvs.parity_deconv import parity_outputs
+
 
 def conv3d_bn_relu(cin: int, cout: int, stride: int = 1, norm: bool = True) -> nn.Sequential:
     if not norm:
@@ -53,14 +55,31 @@ class CostRegularization(nn.Module):
         volume = volume.contiguous(memory_format=torch.channels_last_3d)
         x1 = self.c1(self.down1(volume))  # (B, base, h/2, w/2, M/2)
         x2 = self.c2(self.down2(x1))  # (B, 2base, h/4, w/4, M/4)
-        if torch.is_grad_enabled():
+        if torch.is_grad_enabled() or self.training:
             x1 = x1 + self.up2(x2)
             x0 = volume + self.up1(x1)  # (B, C, h, w, M), channels-last memory
-        else:  # inference: the skips are added into the fresh decoder outputs, no new volume
-            x1 = self.up2(x2).add_(x1)
-            x0 = self.up1(x1).add_(volume)
-        # the 1x1x1 convolution as a matmul over channels (what the CL memory holds innermost);
-        # the same weights, without the slow 1x1x1 kernel torch picks on one thread
-        w = self.logits.weight.view(1, -1)
-        out = torch.nn.functional.linear(x0.permute(0, 2, 3, 4, 1), w, self.logits.bias)  # (B, h, w, M, 1)
-        return out[..., 0].permute(0, 3, 1, 2).contiguous()  # (B, M, h, w)
+            # the 1x1x1 convolution as a matmul over channels (what the CL memory holds innermost);
+            # the same weights, without the slow 1x1x1 kernel torch picks on one thread
+            out = torch.nn.functional.linear(x0.permute(0, 2, 3, 4, 1), self.logits.weight.view(1, -1),
+                                             self.logits.bias)[..., 0]  # (B, h, w, M)
+        else:
+            out = self._inference_decoder(volume, x1, x2)
+        return out.permute(0, 3, 1, 2).contiguous()  # (B, M, h, w)
+
+    def _inference_decoder(self, volume: torch.Tensor, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        """The decoder without autograd: (B, h, w, M) logits, the same values as the training path.
+
+        The transposed convolutions run parity by parity (parity_deconv.py): up2's classes
+        are added into the skip x1 in place, and up1's are reduced to logits at once, so
+        the full-resolution decoder volume is never built. The 1x1x1 logits convolution is
+        linear, so it splits into w . volume + b plus w . relu(up1(x1)) per parity class.
+        """
+        up2_conv, up2_pointwise = self.up2[0], self.up2[1:]
+        for index, y in parity_outputs(x2, up2_conv):
+            x1[index].add_(up2_pointwise(y))
+        w = self.logits.weight.view(1, -1)  # (1, C)
+        out = torch.nn.functional.linear(volume.permute(0, 2, 3, 4, 1), w, self.logits.bias)[..., 0]  # (B, h, w, M)
+        up1_conv, up1_pointwise = self.up1[0], self.up1[1:]
+        for index, y in parity_outputs(x1, up1_conv):
+            out[index[:1] + index[2:]] += up1_pointwise(y).permute(0, 2, 3, 4, 1) @ w[0]
+        return out

@@ -56,13 +56,21 @@ class WarpField:
     half: torch.Tensor  # (B,) metres
 
     def grid(self, heights: torch.Tensor) -> torch.Tensor:
-        """(B, h, w, M) heights in metres, float64 -> normalised source (gx, gy): (B, h, w, M, 2) float64."""
-        t = ((heights - self.mid.view(-1, 1, 1, 1)) / self.half.view(-1, 1, 1, 1)).unsqueeze(-1)
+        """(B, h, w, M) heights in metres, float64 -> normalised source (gx, gy): (B, h, w, M, 2) in coef's dtype."""
+        t = ((heights - self.mid.view(-1, 1, 1, 1)) / self.half.view(-1, 1, 1, 1)).to(self.coef.dtype).unsqueeze(-1)
         deg = self.coef.shape[1] - 1
         g = self.coef[:, deg].unsqueeze(3) * t
         for k in range(deg - 1, 0, -1):  # Horner, in place on the fresh g
             g.add_(self.coef[:, k].unsqueeze(3)).mul_(t)
         return g.add_(self.coef[:, 0].unsqueeze(3))
+
+    def to(self, dtype: torch.dtype) -> "WarpField":
+        """The field with its coefficients in `dtype`: float32 suffices for sampling.
+
+        The coefficients are grid_sample-normalised positions (|g| <= 1 in the window), so
+        float32 rounding is about 6e-8 of the window's half size: 2e-5 px in a 600-px window.
+        """
+        return WarpField(coef=self.coef.to(dtype), mid=self.mid, half=self.half)
 
     def rows(self, r0: int, r1: int) -> "WarpField":
         """The field of stage rows r0:r1 (a view, no copy)."""
@@ -145,18 +153,24 @@ def build_warp_fields(ref: TorchRPC, srcs: list[TorchRPC], src_sizes: list[tuple
 
 
 def warp_features(src_feat: torch.Tensor, field: WarpField, heights: torch.Tensor,
-                  src_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  src_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Sample source features at the hypotheses.
 
     src_feat: (B, C, hs, ws) features of the source window the field was built for.
     heights: (B, h, w, M) float64 metres. src_mask: optional (B, 1, hs, ws), 1 where the
     window holds image pixels (0 beyond the image's edges or on nodata).
     Returns features (B, C, h, w, M), zero where the hypothesis falls outside the window or
-    the mask, and a validity mask (B, 1, h, w, M), both float32.
+    the mask, and a validity mask (B, 1, h, w, M) float32, or None when every hypothesis
+    falls inside the window and no mask is given (the common case, checked with one pass).
     """
     B, C = src_feat.shape[:2]
     _, h, w, M = heights.shape
     g = field.grid(heights).to(src_feat.dtype)  # (B, h, w, M, 2)
+    lo, hi = torch.aminmax(g)  # NaN makes both NaN, and the test below False
+    if src_mask is None and bool(lo >= -1.0) and bool(hi <= 1.0):
+        out = F.grid_sample(src_feat, g.view(B, h, w * M, 2), mode="bilinear", padding_mode="zeros",
+                            align_corners=False)
+        return out.view(B, C, h, w, M), None
     valid = (g.abs() <= 1.0).all(dim=-1)  # NaN compares False
     # points outside (and NaN) go far outside, where zero padding gives exact zeros
     g.masked_fill_(~valid.unsqueeze(-1), 4.0)
