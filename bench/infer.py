@@ -117,8 +117,8 @@ def weights_file(workdir: Path) -> str:
     return str(save_weights(TSSatMVSNet().eval(), workdir / "untrained.pt"))
 
 
-def child(scene: str, tile: int, weights: str, threads: int, out: str) -> dict:
-    """One run_infer of view v0 with sources v1, v2; returns time and peak RSS."""
+def child(scene: str, tile: int, weights: str, threads: int, workers: int, out: str) -> dict:
+    """One run_infer of view v0 with sources v1, v2 (`workers` tiles at once, 0: the default); time and peak RSS."""
     import torch
 
     from satpipe.io.pairs import Pair, Source, save_pairs
@@ -129,7 +129,8 @@ def child(scene: str, tile: int, weights: str, threads: int, out: str) -> dict:
     pairs = save_pairs([Pair("v0", [Source("v1"), Source("v2")])], Path(out).parent / f"pairs_{tile}.json")
     t0 = time.time()
     result = run_infer([scene], out, InferConfig(weights=weights, pairs=str(pairs), tile=tile, overlap=64,
-                                                 device="cpu"), overwrite=True)
+                                                 device="cpu", threads=threads, tile_workers=workers),
+                       overwrite=True)
     wall = time.time() - t0
     info = result.info["infer"]["views"]["v0"]
     return {"wall_s": wall, "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -273,7 +274,8 @@ def main() -> None:
     ap.add_argument("--sizes", default="1024,4096")
     ap.add_argument("--tiles", default="256,512,1024")
     ap.add_argument("--big-tile", type=int, default=512, help="tile size for the larger images")
-    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads per tile worker (0: the default)")
+    ap.add_argument("--tile-workers", type=int, default=0, help="tiles at once (0: the default, one per core)")
     ap.add_argument("--workdir", default=None)
     ap.add_argument("--memory-model", action="store_true", help="fit the tile memory model instead")
     ap.add_argument("--tile-cpu", action="store_true", help="time one tile in CPU seconds instead")
@@ -282,7 +284,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.child:
         scene, tile, weights, out = args.child
-        print(json.dumps(child(scene, int(tile), weights, args.threads, out)))
+        print(json.dumps(child(scene, int(tile), weights, args.threads, args.tile_workers, out)))
         return
     if args.memory_child:
         scene, tile, views, planes, weights = args.memory_child
@@ -309,8 +311,8 @@ def main() -> None:
             make_scene(scene, size)
             print(f"made a {size}x{size} three-view scene in {time.time() - t0:.0f} s", file=sys.stderr)
         for tile in (tiles if size == sizes[0] else [args.big_tile]):
-            cmd = [sys.executable, __file__, "--threads", str(args.threads), "--child", str(scene), str(tile),
-                   weights, str(work / f"out_{size}_{tile}")]
+            cmd = [sys.executable, __file__, "--threads", str(args.threads), "--tile-workers", str(args.tile_workers),
+                   "--child", str(scene), str(tile), weights, str(work / f"out_{size}_{tile}")]
             res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
             if res.returncode:
                 print(res.stderr, file=sys.stderr)
@@ -320,7 +322,7 @@ def main() -> None:
             print(f"size {size} tile {tile}: {r}", file=sys.stderr)
     base_rss = next((r["rss_mib"] for s, t, r in rows if s == sizes[0] and t == args.big_tile), None)
     print(f"weights: {'shipped' if 'untrained' not in weights else 'untrained (same cost)'}; "
-          f"torch threads: {args.threads or 'default'}\n")
+          f"tile workers: {args.tile_workers or 'default'}; torch threads per worker: {args.threads or 'default'}\n")
     print("| image | tile | tiles | time (s) | MPix/s | peak RSS (MiB) | RSS vs 1st size, same tile |")
     print("|---|---|---|---|---|---|---|")
     for size, tile, r in rows:

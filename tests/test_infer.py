@@ -225,3 +225,67 @@ def test_flat_or_empty_image_gives_one_error_line(scene_dir, weights, tmp_path, 
     assert f"{which}.tif" in lines[0]
     assert ("constant image" in lines[0]) if kind == "constant" else ("no valid pixel" in lines[0])
     assert not (tmp_path / "o" / "scene.json").exists()
+
+
+def test_tile_workers_give_the_same_heights_in_tile_order(scene_dir, weights, tmp_path):
+    cfg = dict(weights=str(weights), tile=48, overlap=16, device="cpu", threads=1, max_sources=1, range_prepass=0)
+    a = run_infer([scene_dir], tmp_path / "one", InferConfig(**cfg, tile_workers=1))
+    calls = []
+    b = run_infer([scene_dir], tmp_path / "three", InferConfig(**cfg, tile_workers=3),
+                  progress=lambda d, t: calls.append((d, t)))
+    assert [d for d, _ in calls] == list(range(1, 13)) and {t for _, t in calls} == {12}
+    for vid in ("v0", "v1", "v2"):
+        for product in ("heights", "confidence"):
+            with rasterio.open(a.product_path(product, vid)) as da, rasterio.open(b.product_path(product, vid)) as db:
+                assert np.array_equal(da.read(1), db.read(1), equal_nan=True)
+
+
+def test_a_failing_tile_stops_the_workers_and_leaves_no_result(scene_dir, weights, tmp_path, monkeypatch):
+    import satpipe.mvs.inference as inference
+
+    forward, calls = inference._forward_tile, []
+
+    def failing(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("tile 3 broke")
+        return forward(*args, **kwargs)
+
+    monkeypatch.setattr(inference, "_forward_tile", failing)
+    cfg = InferConfig(weights=str(weights), tile=48, overlap=16, device="cpu", max_sources=1, range_prepass=0,
+                      tile_workers=2, pairs=str(save_pairs([Pair("v0", [Source("v1")])], tmp_path / "p.json")))
+    with pytest.raises(RuntimeError, match="tile 3 broke"):
+        run_infer([scene_dir], tmp_path / "o", cfg)
+    assert not (tmp_path / "o" / "scene.json").exists()
+    assert not (tmp_path / "o" / "heights" / "v0.tif").exists()
+    assert len(calls) <= 4  # the queued tiles were dropped
+
+
+def test_tile_parallelism_defaults(monkeypatch):
+    from satpipe.pipelines.infer import tile_parallelism
+
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert tile_parallelism(InferConfig(), cpu) == (4, 1)  # a tile per core, one thread each
+    assert tile_parallelism(InferConfig(threads=2), cpu) == (2, 2)
+    assert tile_parallelism(InferConfig(threads=8), cpu) == (1, 8)
+    assert tile_parallelism(InferConfig(tile_workers=3), cpu) == (3, 1)
+    assert tile_parallelism(InferConfig(tile_workers=1), cpu) == (1, 0)  # torch's own threads
+    assert tile_parallelism(InferConfig(threads=2), cuda) == (1, 2)
+    with pytest.raises(Exception, match="tile_workers"):
+        InferConfig(tile_workers=-1).validate()
+
+
+def test_fewer_tile_workers_where_memory_holds_fewer_tiles():
+    from satpipe.mvs.inference import Tile, _fit_memory
+    from satpipe.mvs.memory import SAFETY, tile_peak_bytes
+
+    def plan(size):
+        return [Tile(0, 0, size, size, (0, 0, size, size))], [(0.0, 1.0)], [[(0, 0, size, size)]]
+
+    planes = [16, 8, 4]
+    need = SAFETY * tile_peak_bytes(256, 256, planes, [256 * 256])
+    planned, workers = _fit_memory(256, plan, plan(256), planes, 2.5 * need / (1 << 30), "img.tif", 4)
+    assert planned[0][0].w == 256 and workers == 2
+    _, workers = _fit_memory(256, plan, plan(256), planes, 0.0, "img.tif", 1)
+    assert workers == 1

@@ -14,6 +14,8 @@ from __future__ import annotations
 import logging
 import math
 import warnings
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
@@ -285,14 +287,19 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
                gsd: float, out_heights: Path, out_confidence: Path, *, tile: int = 512, overlap: int = 64,
                source_margin: int = 16, device: torch.device | str = "cpu", out_slope: Path | None = None,
                out_slope_direction: Path | None = None, coarse: tuple[np.ndarray, int, float] | None = None,
-               progress: Callable[[int, int], None] | None = None, memory_limit_gib: float = 0.0) -> ViewResult:
+               progress: Callable[[int, int], None] | None = None, memory_limit_gib: float = 0.0,
+               tile_workers: int = 1, worker_threads: int = 0) -> ViewResult:
     """Infer the reference view's heights tile by tile and write the rasters (atomically).
 
     coarse: (height map, factor, share at the range limits) of a coarse pass; each tile then
     searches the heights that map gives it (`tile_ranges`) instead of the whole range.
+    tile_workers: tiles run through the network at once, each in its own thread on
+    `worker_threads` torch threads (0: torch's setting). Windows are read and results
+    written in this thread, in tile order, so at most tile_workers + 1 tiles are in hand.
     On CPU the tile is first checked against the memory available (capped by
     `memory_limit_gib` when > 0): a tile that would not fit is shrunk with a warning, and a
-    ResourceError is raised when not even the smallest one fits.
+    ResourceError is raised when not even the smallest one fits; fewer workers run when
+    that many tiles would not fit at once.
     """
     import time
 
@@ -307,9 +314,11 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
         return tiles, ranges, [source_windows(ref.rpc, s.rpc, tiles, ranges, source_margin) for s in sources]
 
     tiles, ranges, windows = plan(tile)
+    workers = max(1, tile_workers) if device.type == "cpu" else 1
     if device.type == "cpu":
-        tiles, ranges, windows = _fit_memory(tile, plan, (tiles, ranges, windows), model.config.planes,
-                                             memory_limit_gib, ref.image)
+        (tiles, ranges, windows), workers = _fit_memory(tile, plan, (tiles, ranges, windows), model.config.planes,
+                                                        memory_limit_gib, ref.image, workers)
+    workers = min(workers, len(tiles))
     g = torch.tensor([gsd], dtype=torch.float64, device=device)
     n_valid = n_limit = 0
     with ExitStack() as stack:
@@ -330,48 +339,49 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
         if out_slope_direction is not None:
             out_d = _open_output(stack, out_slope_direction, ref.width, ref.height, "uint8", 255, ref.rpc,
                                  "slope direction code (0-8, 4 vertical)", None)
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="satpipe-tile", initializer=_set_worker_threads,
+                                  initargs=(worker_threads,))
+        # on an error or an interrupt: drop the queued tiles, let the running ones finish
+        stack.callback(pool.shutdown, wait=True, cancel_futures=True)
+        pending: deque = deque()
+
+        def write_tile(k: int, t: Tile, inside: np.ndarray, result: Future) -> None:
+            nonlocal n_valid, n_limit
+            res = result.result()
+            ok = res["covered"] & inside & np.isfinite(res["height"])
+            kx, ky, kw, kh = t.keep
+            sl = (slice(ky - t.y0, ky - t.y0 + kh), slice(kx - t.x0, kx - t.x0 + kw))
+            hk = np.where(ok, res["height"], np.nan)[sl].astype(np.float32)
+            win = Window(kx, ky, kw, kh)
+            out_h.write(hk, 1, window=win)
+            out_c.write(np.where(ok, res["confidence"], np.nan)[sl].astype(np.float32), 1, window=win)
+            if out_s is not None:
+                out_s.write(np.where(ok, res["slope"], np.nan)[sl].astype(np.float32), 1, window=win)
+            if out_d is not None:
+                out_d.write(np.where(ok, res["slope_direction"], 255)[sl].astype(np.uint8), 1, window=win)
+            valid = np.isfinite(hk)
+            limit = res["at_limit"].repeat(4, axis=0).repeat(4, axis=1)[sl]
+            n_valid += int(valid.sum())
+            n_limit += int((limit & valid).sum())
+            if progress is not None:
+                progress(k + 1, len(tiles))
+
         for k, t in enumerate(tiles):
             img, inside = read_window(ref_ds, t.x0, t.y0, t.w, t.h)
-            images = [normalize_radiometry(img, inside)]
-            masks = [inside]
-            rpcs = [ref.rpc.cropped(t.x0, t.y0)]
+            images, masks, rpcs = [normalize_radiometry(img, inside)], [inside], [ref.rpc.cropped(t.x0, t.y0)]
             for s, ds, wins in zip(sources, src_ds, windows):
                 x0, y0, w, h = wins[k]
                 simg, sin = read_window(ds, x0, y0, w, h)
                 images.append(normalize_radiometry(simg, sin))
                 masks.append(sin)
                 rpcs.append(s.rpc.cropped(x0, y0))
-            hr = torch.tensor([ranges[k]], dtype=torch.float64, device=device)
-            with torch.inference_mode():
-                out = model([torch.from_numpy(i)[None, None].to(device) for i in images],
-                            [TorchRPC.from_models(r, device) for r in rpcs], hr, g,
-                            [torch.from_numpy(m.astype(np.float32))[None, None].to(device) for m in masks])
-            height = out["height"][0, 0].cpu().numpy()
-            conf = out["confidence"][0, 0].float().cpu().numpy()
-            ok = out["covered"][0, 0].cpu().numpy() & inside & np.isfinite(height)
-            kx, ky, kw, kh = t.keep
-            sl = (slice(ky - t.y0, ky - t.y0 + kh), slice(kx - t.x0, kx - t.x0 + kw))
-            hk = np.where(ok, height, np.nan)[sl].astype(np.float32)
-            ck = np.where(ok, conf, np.nan)[sl].astype(np.float32)
-            win = Window(kx, ky, kw, kh)
-            out_h.write(hk, 1, window=win)
-            out_c.write(ck, 1, window=win)
-            if out_s is not None or out_d is not None:
-                ht = out["height"][:, :, :, :].to(torch.float64)
-                if out_s is not None:
-                    s_map = slope_map(ht)[0, 0].cpu().numpy()
-                    out_s.write(np.where(ok, s_map, np.nan)[sl].astype(np.float32), 1, window=win)
-                if out_d is not None:
-                    d_map = slope_direction(ht)[0].cpu().numpy().astype(np.uint8)
-                    out_d.write(np.where(ok, d_map, 255)[sl].astype(np.uint8), 1, window=win)
-            valid = np.isfinite(hk)
-            limit = out["at_limit"][0, 0].cpu().numpy().repeat(4, axis=0).repeat(4, axis=1)[sl]
-            n_valid += int(valid.sum())
-            n_limit += int((limit & valid).sum())
-            del out  # the tile's tensors: freed before the heap is trimmed
-            release_freed_memory()
-            if progress is not None:
-                progress(k + 1, len(tiles))
+            job = pool.submit(_forward_tile, model, images, masks, rpcs, ranges[k], g, device,
+                              out_s is not None, out_d is not None)
+            pending.append((k, t, inside, job))
+            while len(pending) > workers:  # one tile read ahead while the workers run
+                write_tile(*pending.popleft())
+        while pending:
+            write_tile(*pending.popleft())
     total = ref.width * ref.height
     # with a coarse pass, only it searched the scene's whole range
     limit_share = coarse[2] if coarse is not None else ((n_limit / n_valid) if n_valid else 0.0)
@@ -380,8 +390,34 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
                       search_range_m=float(np.mean([b - a for a, b in ranges])), seconds=time.time() - t_start)
 
 
-def _fit_memory(tile: int, plan, planned, planes: list[int], memory_limit_gib: float, image: Path):
-    """The tile plan `planned` for `tile` if its tiles fit in memory, else the plan of a smaller tile."""
+def _set_worker_threads(threads: int) -> None:
+    if threads:
+        torch.set_num_threads(threads)
+
+
+def _forward_tile(model: TSSatMVSNet, images: list[np.ndarray], masks: list[np.ndarray], rpcs: list[RPCModel],
+                  height_range: tuple[float, float], gsd: torch.Tensor, device: torch.device, slope: bool,
+                  direction: bool) -> dict[str, np.ndarray]:
+    """One tile through the network (in a worker thread): its maps as (h, w) arrays, at_limit (h/4, w/4)."""
+    hr = torch.tensor([height_range], dtype=torch.float64, device=device)
+    with torch.inference_mode():
+        out = model([torch.from_numpy(i)[None, None].to(device) for i in images],
+                    [TorchRPC.from_models(r, device) for r in rpcs], hr, gsd,
+                    [torch.from_numpy(m.astype(np.float32))[None, None].to(device) for m in masks])
+        res = {"height": out["height"][0, 0].cpu().numpy(), "confidence": out["confidence"][0, 0].float().cpu().numpy(),
+               "covered": out["covered"][0, 0].cpu().numpy(), "at_limit": out["at_limit"][0, 0].cpu().numpy()}
+        if slope:
+            res["slope"] = slope_map(out["height"])[0, 0].cpu().numpy()
+        if direction:
+            res["slope_direction"] = slope_direction(out["height"])[0].cpu().numpy().astype(np.uint8)
+    del out  # the tile's tensors: freed before the heap is trimmed
+    release_freed_memory()
+    return res
+
+
+def _fit_memory(tile: int, plan, planned, planes: list[int], memory_limit_gib: float, image: Path, workers: int):
+    """(tile plan, workers): the plan `planned` for `tile` if one tile fits in memory, else the plan of a
+    smaller tile; and as many of `workers` as can hold a tile each at once (at least one)."""
     from satpipe.mvs.memory import MIB, SAFETY, available_bytes, fit_tile, tile_peak_bytes
 
     plans = {tile: planned}
@@ -397,12 +433,17 @@ def _fit_memory(tile: int, plan, planned, planes: list[int], memory_limit_gib: f
         log.warning("%s: a %d-pixel tile would need about %.0f MiB of the %.0f MiB available; using %d-pixel tiles "
                     "(about %.0f MiB)", image, tile, SAFETY * needed(tile) / MIB, fit.available_bytes / MIB,
                     fit.tile, fit.needed_bytes / MIB)
-    return plans[fit.tile]
+    fitting = max(1, min(workers, int(fit.available_bytes // fit.needed_bytes)))
+    if fitting < workers:
+        log.info("%s: %d tiles at once would need about %.0f MiB of the %.0f MiB available; running %d", image,
+                 workers, workers * fit.needed_bytes / MIB, fit.available_bytes / MIB, fitting)
+    return plans[fit.tile], fitting
 
 
 def coarse_pass(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], height_range: tuple[float, float],
                 gsd: float, factor: int, workdir: Path, *, tile: int = 512, device="cpu",
-                memory_limit_gib: float = 0.0) -> tuple[np.ndarray, int, float] | None:
+                memory_limit_gib: float = 0.0, tile_workers: int = 1,
+                worker_threads: int = 0) -> tuple[np.ndarray, int, float] | None:
     """Heights of the reference at 1/factor resolution over the whole range (None if too small).
 
     Returns (coarse heights, factor, share of pixels at a limit of the range).
@@ -420,7 +461,8 @@ def coarse_pass(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], he
     try:
         result = infer_view(model, small[0], small[1:], height_range, gsd * factor, workdir / "heights.tif",
                             workdir / "confidence.tif", tile=tile, overlap=32, device=device,
-                            memory_limit_gib=memory_limit_gib)
+                            memory_limit_gib=memory_limit_gib, tile_workers=tile_workers,
+                            worker_threads=worker_threads)
     except ResourceError as exc:  # name the user's image, not the decimated copy
         raise ResourceError(f"{exc.problem} (coarse pass at 1/{factor})", ref.image) from None
     return read_nodata_masked(result.heights), factor, result.at_range_limit

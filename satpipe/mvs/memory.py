@@ -93,21 +93,26 @@ def available_bytes(limit_gib: float = 0.0) -> float:
     return min(avail, limit_gib * (1 << 30)) if limit_gib > 0 else avail
 
 
+def current_dask_worker():
+    """The Dask worker this code runs on, or None (no import cost where distributed is not loaded)."""
+    import sys
+
+    if "distributed" not in sys.modules:
+        return None
+    from distributed import get_worker
+
+    try:
+        return get_worker()
+    except ValueError:
+        return None
+
+
 def dask_worker_headroom() -> float | None:
     """Bytes this Dask worker may still use (its limit times the terminate fraction, less its RSS).
 
     None outside a worker, or for a worker without a memory limit.
     """
-    import sys
-
-    if "distributed" not in sys.modules:  # never a worker, and no import cost
-        return None
-    from distributed import get_worker
-
-    try:
-        worker = get_worker()
-    except ValueError:
-        return None
+    worker = current_dask_worker()
     manager = getattr(worker, "memory_manager", None)
     limit = getattr(manager, "memory_limit", None)
     if not limit:

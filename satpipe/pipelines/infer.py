@@ -46,7 +46,8 @@ class InferConfig:
     tile: int = 512
     overlap: int = 64
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    threads: int = 0  # torch CPU threads per inference task (0: torch's default)
+    threads: int = 0  # torch CPU threads per tile worker (0: torch's default with one worker, else 1)
+    tile_workers: int = 0  # tiles inferred at once on CPU (0: one per core, by `threads`; 1 on a Dask worker)
     source_margin: int = 16  # pixels added around each source window
     range_prepass: int = 4  # first infer at 1/N resolution to narrow each tile's height range (0: off)
     max_sources: int = 0  # 0: all the sources pairs.json lists
@@ -64,8 +65,8 @@ class InferConfig:
             raise ConfigError(f"tile must be a multiple of {SIZE_MULTIPLE} and at least {2 * SIZE_MULTIPLE}, got {self.tile}")
         if not 0 <= self.overlap < self.tile:
             raise ConfigError(f"overlap must be in [0, tile), got {self.overlap}")
-        if self.source_margin < 0 or self.max_sources < 0 or self.threads < 0 or self.memory_gib < 0:
-            raise ConfigError("source_margin, max_sources, threads and memory_gib must be >= 0")
+        if min(self.source_margin, self.max_sources, self.threads, self.tile_workers, self.memory_gib) < 0:
+            raise ConfigError("source_margin, max_sources, threads, tile_workers and memory_gib must be >= 0")
         if self.range_prepass < 0 or self.range_prepass == 1:
             raise ConfigError(f"range_prepass must be 0 (off) or a factor >= 2, got {self.range_prepass}")
         from satpipe.pipelines.executor import check_scheduler
@@ -114,6 +115,30 @@ def _load_model(config: InferConfig, device):
     return _MODELS[key]
 
 
+def tile_parallelism(config: InferConfig, device) -> tuple[int, int]:
+    """(tile workers, torch threads per worker; 0 = torch's setting) of one inference task.
+
+    On CPU, by default, every core the process may use runs a tile of its own on one thread
+    (`threads` each when set): tiles are independent, and per-tile parallelism scales better
+    than torch's threads inside one tile, where the small warping blocks and grid sampling
+    keep the second core partly idle. A Dask worker runs one tile at a time: the cluster
+    already runs views side by side. On CUDA one tile at a time.
+    """
+    import os
+
+    from satpipe.mvs.memory import current_dask_worker
+
+    if device.type != "cpu":
+        return 1, config.threads
+    if config.tile_workers:
+        return config.tile_workers, config.threads or (1 if config.tile_workers > 1 else 0)
+    if current_dask_worker() is not None:
+        return 1, config.threads
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    threads = config.threads or 1
+    return max(1, cores // threads), threads
+
+
 def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
     """Infer one reference view (a picklable task, run in this process or on a Dask worker)."""
     import torch
@@ -127,6 +152,7 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
         torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
     model, _ = _load_model(config, device)
+    workers, threads = tile_parallelism(config, device)
     with limited_gdal_cache():  # the tiles' windows and outputs, not whole images, in GDAL's cache
         out = Path(task["out"])
         paths = task["paths"]
@@ -136,7 +162,8 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
             try:
                 coarse = coarse_pass(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
                                      config.range_prepass, work, tile=config.tile, device=device,
-                                     memory_limit_gib=config.memory_gib)
+                                     memory_limit_gib=config.memory_gib, tile_workers=workers,
+                                     worker_threads=threads)
             finally:
                 remove_tree(work)
         result = infer_view(
@@ -144,7 +171,8 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
             out / paths["confidence"], tile=config.tile, overlap=config.overlap, source_margin=config.source_margin,
             device=device, out_slope=out / paths["slope"] if "slope" in paths else None,
             out_slope_direction=out / paths["slope_direction"] if "slope_direction" in paths else None,
-            coarse=coarse, progress=progress, memory_limit_gib=config.memory_gib)
+            coarse=coarse, progress=progress, memory_limit_gib=config.memory_gib, tile_workers=workers,
+            worker_threads=threads)
     return describe(result)
 
 
