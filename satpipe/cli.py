@@ -602,5 +602,25 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(1)
 
 
+def console_main() -> None:
+    """The `satpipe` command: main(), then an exit that a late Ctrl-C cannot turn into a signal death.
+
+    Once main has finished (its result written and reported, or its error printed), SIGINT
+    is ignored: a Ctrl-C while the interpreter shuts down would otherwise kill the process by
+    the signal (status -2, a traceback) though nothing is left to interrupt. One that lands
+    as main returns is reported like any other interruption.
+    """
+    import signal
+
+    try:
+        main()
+    except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        click.echo("satpipe: interrupted", err=True)
+        sys.exit(130)
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 if __name__ == "__main__":
-    main()
+    console_main()

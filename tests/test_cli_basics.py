@@ -27,3 +27,36 @@ def test_unknown_option_is_a_usage_error():
     out = _satpipe("--no-such-option")
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
+
+
+#: a process that runs the `satpipe` entry point with a Ctrl-C at a chosen late moment
+_LATE_CTRL_C = """
+import atexit, os, signal, sys, time
+from satpipe import cli
+
+def ctrl_c():
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(0.2)  # Python runs its handler at the next instruction
+
+if sys.argv[1] == "as-main-returns":
+    real = cli.main
+    def main_then_ctrl_c(argv=None):
+        try:
+            real(argv)
+        finally:
+            ctrl_c()
+    cli.main = main_then_ctrl_c
+else:  # during the interpreter's shutdown
+    atexit.register(ctrl_c)
+sys.argv = ["satpipe", "--version"]
+cli.console_main()
+"""
+
+
+def test_a_late_ctrl_c_never_kills_the_command_by_its_signal():
+    shutdown = subprocess.run([sys.executable, "-c", _LATE_CTRL_C, "at-shutdown"], capture_output=True, text=True)
+    assert shutdown.returncode == 0, shutdown.stderr  # the command had finished: its status stands
+    assert "KeyboardInterrupt" not in shutdown.stderr and "satpipe" in shutdown.stdout
+    late = subprocess.run([sys.executable, "-c", _LATE_CTRL_C, "as-main-returns"], capture_output=True, text=True)
+    assert late.returncode == 130, late.stderr  # not -2, the signal's own death
+    assert "Traceback" not in late.stderr and late.stderr.strip().splitlines()[-1] == "satpipe: interrupted"
