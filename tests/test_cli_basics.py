@@ -34,6 +34,9 @@ _LATE_CTRL_C = """
 import atexit, os, signal, sys, time
 from satpipe import cli
 
+# as started from a terminal (a background job of a script inherits SIGINT ignored)
+signal.signal(signal.SIGINT, signal.default_int_handler)
+
 def ctrl_c():
     os.kill(os.getpid(), signal.SIGINT)
     time.sleep(0.2)  # Python runs its handler at the next instruction

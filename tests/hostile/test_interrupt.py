@@ -51,8 +51,10 @@ def baseline(run_config) -> tuple[bytes, float]:
 
 
 def _interrupt(config: Path, out: Path, sig: int, delay: float) -> subprocess.CompletedProcess:
+    # SIGINT at its default in the child, as from a terminal: a background job of a script
+    # inherits it ignored, and the signal would then test nothing
     proc = subprocess.Popen(_command(config, out), env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     time.sleep(delay)
     proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=120)
