@@ -600,6 +600,11 @@ def main(argv: list[str] | None = None) -> None:
             raise
         click.echo("satpipe: error: out of memory (try a smaller --tile)", err=True)
         sys.exit(1)
+    except Exception as exc:
+        if not _caused_by_interrupt(exc):
+            raise
+        click.echo("satpipe: interrupted", err=True)
+        sys.exit(130)
 
 
 def console_main() -> None:
@@ -607,19 +612,48 @@ def console_main() -> None:
 
     Once main has finished (its result written and reported, or its error printed), SIGINT
     is ignored: a Ctrl-C while the interpreter shuts down would otherwise kill the process by
-    the signal (status -2, a traceback) though nothing is left to interrupt. One that lands
-    as main returns is reported like any other interruption.
+    the signal (status -2, a traceback) though nothing is left to interrupt. An interrupted
+    command leaves at once with status 130 (after flushing its output and logs): the
+    interpreter's own shutdown could still turn the handled interrupt into a death by
+    SIGINT. One that lands as main returns is reported like any other interruption.
     """
     import signal
 
     try:
         main()
     except KeyboardInterrupt:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        click.echo("satpipe: interrupted", err=True)
-        sys.exit(130)
+        _exit_interrupted(announce=True)
+    except SystemExit as exc:
+        if exc.code == 130:
+            _exit_interrupted(announce=False)
+        raise
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _exit_interrupted(announce: bool) -> None:
+    import os
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if announce:
+        click.echo("satpipe: interrupted", err=True)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(130)
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt stands behind `exc` (Python wraps one raised in some hooks,
+    e.g. a class's __set_name__ during an import, in a RuntimeError)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 if __name__ == "__main__":

@@ -41,7 +41,14 @@ def ctrl_c():
     os.kill(os.getpid(), signal.SIGINT)
     time.sleep(0.2)  # Python runs its handler at the next instruction
 
-if sys.argv[1] == "as-main-returns":
+if sys.argv[1] == "wrapped":  # Python wraps an interrupt in some hooks (__set_name__ in an import)
+    def wrapped_interrupt(**kwargs):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise RuntimeError("Error calling __set_name__") from exc
+    cli.cli.main = wrapped_interrupt
+elif sys.argv[1] == "as-main-returns":
     real = cli.main
     def main_then_ctrl_c(argv=None):
         try:
@@ -63,3 +70,6 @@ def test_a_late_ctrl_c_never_kills_the_command_by_its_signal():
     late = subprocess.run([sys.executable, "-c", _LATE_CTRL_C, "as-main-returns"], capture_output=True, text=True)
     assert late.returncode == 130, late.stderr  # not -2, the signal's own death
     assert "Traceback" not in late.stderr and late.stderr.strip().splitlines()[-1] == "satpipe: interrupted"
+    wrapped = subprocess.run([sys.executable, "-c", _LATE_CTRL_C, "wrapped"], capture_output=True, text=True)
+    assert wrapped.returncode == 130, wrapped.stderr
+    assert "Traceback" not in wrapped.stderr and wrapped.stderr.strip() == "satpipe: interrupted"
