@@ -580,7 +580,7 @@ def main(argv: list[str] | None = None) -> None:
         cli.main(args=argv, prog_name="satpipe", standalone_mode=False)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
-    except click.exceptions.Abort:
+    except (click.exceptions.Abort, KeyboardInterrupt):
         # click turns Ctrl-C (and end of input at a prompt) into Abort
         click.echo("satpipe: interrupted", err=True)
         sys.exit(130)
@@ -592,9 +592,6 @@ def main(argv: list[str] | None = None) -> None:
             raise
         click.echo(f"satpipe: error: {exc}", err=True)
         sys.exit(exc.exit_code)
-    except KeyboardInterrupt:
-        click.echo("satpipe: interrupted", err=True)
-        sys.exit(130)
     except MemoryError:
         if _Context.debug:
             raise

@@ -4,7 +4,8 @@ ConvTranspose3d(kernel 3, stride 2, padding 1, output_padding 1) writes the outp
 2i + p of each axis (parity p) from input i alone through tap 1 when p = 0, and from inputs
 i and i + 1 through taps 2 and 0 when p = 1. Each of the 8 parity classes of the output is
 therefore a forward convolution with a 1- or 2-wide kernel over the input padded by one
-voxel at the far end: 27 taps in all, the multiply-adds of the transposed convolution, but on oneDNN's fast forward kernels (on CPU about 4x faster than its transposed one). The
+voxel at the far end: 27 taps in all, the multiply-adds of the transposed convolution, but
+on oneDNN's fast forward kernels (on CPU about 4x faster than its transposed one). The
 caller consumes each class as it comes (adds it into a skip, reduces it to logits), so the
 interleaved full-resolution output need never be written.
 """

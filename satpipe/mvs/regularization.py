@@ -58,13 +58,19 @@ class CostRegularization(nn.Module):
         if torch.is_grad_enabled() or self.training:
             x1 = x1 + self.up2(x2)
             x0 = volume + self.up1(x1)  # (B, C, h, w, M), channels-last memory
-            # the 1x1x1 convolution as a matmul over channels (what the CL memory holds innermost);
-            # the same weights, without the slow 1x1x1 kernel torch picks on one thread
-            out = torch.nn.functional.linear(x0.permute(0, 2, 3, 4, 1), self.logits.weight.view(1, -1),
-                                             self.logits.bias)[..., 0]  # (B, h, w, M)
+            out = self._logits(x0)
         else:
             out = self._inference_decoder(volume, x1, x2)
         return out.permute(0, 3, 1, 2).contiguous()  # (B, M, h, w)
+
+    def _logits(self, x: torch.Tensor) -> torch.Tensor:
+        """The 1x1x1 logits convolution of a (B, C, h, w, M) volume: (B, h, w, M).
+
+        A matmul over the channels (what the channels-last memory holds innermost): the same
+        weights, without the slow 1x1x1 kernel torch picks on one thread.
+        """
+        return torch.nn.functional.linear(x.permute(0, 2, 3, 4, 1), self.logits.weight.view(1, -1),
+                                          self.logits.bias)[..., 0]
 
     def _inference_decoder(self, volume: torch.Tensor, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
         """The decoder without autograd: (B, h, w, M) logits, the same values as the training path.
@@ -77,9 +83,9 @@ class CostRegularization(nn.Module):
         up2_conv, up2_pointwise = self.up2[0], self.up2[1:]
         for index, y in parity_outputs(x2, up2_conv):
             x1[index].add_(up2_pointwise(y))
-        w = self.logits.weight.view(1, -1)  # (1, C)
-        out = torch.nn.functional.linear(volume.permute(0, 2, 3, 4, 1), w, self.logits.bias)[..., 0]  # (B, h, w, M)
+        out = self._logits(volume)  # (B, h, w, M): w . volume + b
+        w = self.logits.weight.view(-1)  # (C,)
         up1_conv, up1_pointwise = self.up1[0], self.up1[1:]
         for index, y in parity_outputs(x1, up1_conv):
-            out[index[:1] + index[2:]] += up1_pointwise(y).permute(0, 2, 3, 4, 1) @ w[0]
+            out[index[:1] + index[2:]] += up1_pointwise(y).permute(0, 2, 3, 4, 1) @ w
         return out
