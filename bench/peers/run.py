@@ -16,6 +16,9 @@ Datasets:
   of the DSMs is ground truth.
 - synth: a ZY-3-like tri-linear three-view scene made by satpipe synth (GeoTIFF images with
   RPC tags, and a true DSM), where every DSM also gets true errors.
+- synth-hills, synth-mountains, synth-plateau (cliffs), synth-valley (a gorge), synth-plains,
+  synth-urban (a village): one smaller scene of each terrain preset, made the same way with
+  seeds (8100 + preset index) that no training run of the shipped weights used.
 """
 
 from __future__ import annotations
@@ -62,8 +65,12 @@ SHIPPED = "S2P shipped DSM"
 #: only place CARS's initial elevation and the ROI footprint, never a result
 PLEIADES_HEIGHTS = {"pair": (2270.0, 2376.0), "triplet": (80.0, 280.0)}
 
-#: the synthetic scene: ZY-3-like tri-linear views (±22° fore/aft), 2.1 m GSD
-SYNTH = {"preset": "hills", "seed": 7, "size": 768, "views": 3, "gsd": 2.1}
+#: the synthetic scenes: ZY-3-like tri-linear views (±22° fore/aft) with a true DSM; "synth"
+#: is the first one compared, the synth-<preset> scenes one per terrain preset
+PRESETS = ("hills", "mountains", "plateau", "valley", "plains", "urban")
+SYNTH_SETS = {"synth": {"preset": "hills", "seed": 7, "size": 768, "views": 3, "gsd": 2.1},
+              **{f"synth-{p}": {"preset": p, "seed": 8100 + i, "size": 512, "views": 3, "gsd": 2.3}
+                 for i, p in enumerate(PRESETS)}}
 
 
 @dataclass
@@ -116,10 +123,10 @@ def pleiades_dataset(data: Path, name: str) -> Dataset:
                    s2p_settings=cfg, references={SHIPPED: shipped})
 
 
-def _make_synth_scene(folder: Path) -> None:
-    """The scene through `satpipe synth`."""
-    cmd = [str(SATPIPE_EXE), "synth", "--preset", SYNTH["preset"], "--seed", str(SYNTH["seed"]),
-           "--size", str(SYNTH["size"]), "--views", str(SYNTH["views"]), "--gsd", str(SYNTH["gsd"]),
+def _make_synth_scene(folder: Path, spec: dict[str, Any]) -> None:
+    """The scene of one SYNTH_SETS entry through `satpipe synth`."""
+    cmd = [str(SATPIPE_EXE), "synth", "--preset", spec["preset"], "--seed", str(spec["seed"]),
+           "--size", str(spec["size"]), "--views", str(spec["views"]), "--gsd", str(spec["gsd"]),
            "--camera", "trilinear", "--out", str(folder)]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
@@ -143,14 +150,14 @@ def _check_rpc_readable_by_peers(image: Path) -> None:
                            f"delete {image.parents[1]} so that satpipe synth makes the scene again") from None
 
 
-def synth_dataset(out: Path) -> Dataset:
+def synth_dataset(out: Path, name: str) -> Dataset:
     import rasterio
 
     from satpipe.io.scene import load_scene
 
-    folder = out / "synth" / "scene"
+    folder = out / name / "scene"
     if not (folder / "scene.json").exists():
-        _make_synth_scene(folder)
+        _make_synth_scene(folder, SYNTH_SETS[name])
     scene = load_scene(folder)
     views = sorted(scene.views, key=lambda v: v.satellite_zenith if v.satellite_zenith is not None else 0.0)
     truth = scene.product_path("gt_dsm")
@@ -163,7 +170,7 @@ def synth_dataset(out: Path) -> Dataset:
     images = [Path(v.image).resolve() for v in views]
     for image in images:
         _check_rpc_readable_by_peers(image)
-    return Dataset(name="synth", images=images, roi=None, footprint=ring,
+    return Dataset(name=name, images=images, roi=None, footprint=ring,
                    height_range=tuple(scene.height_range), epsg=epsg, resolution=resolution,
                    s2p_settings=settings, references={"truth": truth}, truth=truth, scene=folder)
 
@@ -352,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "pleiades_s2p")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "peers")
     parser.add_argument("--datasets", nargs="+", default=["pair", "triplet", "synth"],
-                        choices=["pair", "triplet", "synth"])
+                        choices=["pair", "triplet", *SYNTH_SETS])
     parser.add_argument("--tools", nargs="+", default=list(TOOLS), choices=TOOLS)
     parser.add_argument("--rerun", nargs="*", default=[], choices=TOOLS, help="run these again even if done")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per tool run")
@@ -364,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
     sections = []
     for name in args.datasets:
         t0 = time.perf_counter()
-        ds = synth_dataset(out) if name == "synth" else pleiades_dataset(args.data, name)
+        ds = synth_dataset(out, name) if name in SYNTH_SETS else pleiades_dataset(args.data, name)
         runs = {tool: run_tool(tool, ds, out, tool in args.rerun, args.timeout) for tool in args.tools}
         comp = compare_dataset(ds, runs, out)
         results["datasets"][name] = {"runs": runs, "comparison": comp, "images": [str(p) for p in ds.images],
