@@ -117,7 +117,7 @@ def weights_file(workdir: Path) -> str:
     return str(save_weights(TSSatMVSNet().eval(), workdir / "untrained.pt"))
 
 
-def child(scene: str, tile: int, weights: str, threads: int, workers: int, out: str) -> dict:
+def child(scene: str, tile: int, weights: str, threads: int, workers: int, overlap: int, out: str) -> dict:
     """One run_infer of view v0 with sources v1, v2 (`workers` tiles at once, 0: the default); time and peak RSS."""
     import torch
 
@@ -128,7 +128,7 @@ def child(scene: str, tile: int, weights: str, threads: int, workers: int, out: 
         torch.set_num_threads(threads)
     pairs = save_pairs([Pair("v0", [Source("v1"), Source("v2")])], Path(out).parent / f"pairs_{tile}.json")
     t0 = time.time()
-    result = run_infer([scene], out, InferConfig(weights=weights, pairs=str(pairs), tile=tile, overlap=64,
+    result = run_infer([scene], out, InferConfig(weights=weights, pairs=str(pairs), tile=tile, overlap=overlap,
                                                  device="cpu", threads=threads, tile_workers=workers),
                        overwrite=True)
     wall = time.time() - t0
@@ -276,6 +276,7 @@ def main() -> None:
     ap.add_argument("--big-tile", type=int, default=512, help="tile size for the larger images")
     ap.add_argument("--threads", type=int, default=0, help="torch threads per tile worker (0: the default)")
     ap.add_argument("--tile-workers", type=int, default=0, help="tiles at once (0: the default, one per core)")
+    ap.add_argument("--overlap", type=int, default=None, help="tile overlap in pixels (default: satpipe infer's)")
     ap.add_argument("--workdir", default=None)
     ap.add_argument("--memory-model", action="store_true", help="fit the tile memory model instead")
     ap.add_argument("--tile-cpu", action="store_true", help="time one tile in CPU seconds instead")
@@ -284,7 +285,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.child:
         scene, tile, weights, out = args.child
-        print(json.dumps(child(scene, int(tile), weights, args.threads, args.tile_workers, out)))
+        print(json.dumps(child(scene, int(tile), weights, args.threads, args.tile_workers, args.overlap, out)))
         return
     if args.memory_child:
         scene, tile, views, planes, weights = args.memory_child
@@ -303,6 +304,10 @@ def main() -> None:
             tile_cpu(str(scene), weights)
         return
     tiles = [int(t) for t in args.tiles.split(",")]
+    if args.overlap is None:
+        from satpipe.pipelines.infer import InferConfig
+
+        args.overlap = InferConfig().overlap
     rows = []
     for size in sizes:
         scene = work / f"scene_{size}"
@@ -312,7 +317,7 @@ def main() -> None:
             print(f"made a {size}x{size} three-view scene in {time.time() - t0:.0f} s", file=sys.stderr)
         for tile in (tiles if size == sizes[0] else [args.big_tile]):
             cmd = [sys.executable, __file__, "--threads", str(args.threads), "--tile-workers", str(args.tile_workers),
-                   "--child", str(scene), str(tile), weights, str(work / f"out_{size}_{tile}")]
+                   "--overlap", str(args.overlap), "--child", str(scene), str(tile), weights, str(work / f"out_{size}_{tile}")]
             res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
             if res.returncode:
                 print(res.stderr, file=sys.stderr)
@@ -322,7 +327,8 @@ def main() -> None:
             print(f"size {size} tile {tile}: {r}", file=sys.stderr)
     base_rss = next((r["rss_mib"] for s, t, r in rows if s == sizes[0] and t == args.big_tile), None)
     print(f"weights: {'shipped' if 'untrained' not in weights else 'untrained (same cost)'}; "
-          f"tile workers: {args.tile_workers or 'default'}; torch threads per worker: {args.threads or 'default'}\n")
+          f"tile workers: {args.tile_workers or 'default'}; torch threads per worker: {args.threads or 'default'}; "
+          f"overlap: {args.overlap} px\n")
     print("| image | tile | tiles | time (s) | MPix/s | peak RSS (MiB) | RSS vs 1st size, same tile |")
     print("|---|---|---|---|---|---|---|")
     for size, tile, r in rows:
