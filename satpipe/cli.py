@@ -616,6 +616,8 @@ def console_main() -> None:
     """
     import signal
 
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where it is ignored
+        signal.signal(signal.SIGINT, _interrupt_outside_imports)
     try:
         main()
     except KeyboardInterrupt:
@@ -626,6 +628,25 @@ def console_main() -> None:
         raise
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _interrupt_outside_imports(signum, frame) -> None:
+    """SIGINT handler: KeyboardInterrupt, except during an import, where the signal comes again later.
+
+    Importing a C++ extension (torch, open3d) runs Python code from its module
+    initialisation; a KeyboardInterrupt raised there can escape as a C++ exception and abort
+    the process (SIGABRT: no cleanup, no status 130). Inside an import the signal is sent
+    again 50 ms later, until it lands outside one.
+    """
+    import os
+    import threading
+
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            threading.Timer(0.05, os.kill, (os.getpid(), signum)).start()
+            return
+        frame = frame.f_back
+    raise KeyboardInterrupt
 
 
 def _exit_interrupted(announce: bool) -> None:

@@ -1,5 +1,6 @@
 """The command line lists every command of the mission and exits cleanly."""
 
+import signal
 import subprocess
 import sys
 
@@ -73,3 +74,32 @@ def test_a_late_ctrl_c_never_kills_the_command_by_its_signal():
     wrapped = subprocess.run([sys.executable, "-c", _LATE_CTRL_C, "wrapped"], capture_output=True, text=True)
     assert wrapped.returncode == 130, wrapped.stderr
     assert "Traceback" not in wrapped.stderr and wrapped.stderr.strip() == "satpipe: interrupted"
+
+
+_CTRL_C_IN_AN_IMPORT = r"""
+import signal, sys, time
+from satpipe import cli
+signal.signal(signal.SIGINT, cli._interrupt_outside_imports)
+sys.path.insert(0, sys.argv[1])
+try:
+    import sends_ctrl_c
+except KeyboardInterrupt:
+    print("inside the import")
+    sys.exit(1)
+try:
+    time.sleep(5)
+except KeyboardInterrupt:
+    print("after the import", sends_ctrl_c.DONE)
+    sys.exit(0)
+sys.exit(2)
+"""
+
+
+def test_a_ctrl_c_during_an_import_is_raised_once_the_import_is_done(tmp_path):
+    # an interrupt inside a C++ extension's module initialisation can abort the process
+    (tmp_path / "sends_ctrl_c.py").write_text("import os, signal, time\nos.kill(os.getpid(), signal.SIGINT)\n"
+                                              "time.sleep(0.3)\nDONE = True\n")
+    done = subprocess.run([sys.executable, "-c", _CTRL_C_IN_AN_IMPORT, str(tmp_path)], capture_output=True, text=True,
+                          timeout=60, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert done.stdout.strip() == "after the import True"

@@ -23,8 +23,9 @@ from .conftest import assert_files_whole
 pytestmark = pytest.mark.slow
 
 STAGES = ("select-views", "infer", "fuse-dsm")
-#: one torch / BLAS thread: the same arithmetic in every run, and light on a shared machine
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: one torch / BLAS thread: the same arithmetic in every run, and light on a shared machine;
+#: a crash (SIGABRT, SIGSEGV) prints the Python stack into the failure's stderr
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONFAULTHANDLER": "1"}
 
 
 def _command(config: Path, out: Path) -> list[str]:
