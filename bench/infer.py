@@ -317,7 +317,8 @@ def main() -> None:
             print(f"made a {size}x{size} three-view scene in {time.time() - t0:.0f} s", file=sys.stderr)
         for tile in (tiles if size == sizes[0] else [args.big_tile]):
             cmd = [sys.executable, __file__, "--threads", str(args.threads), "--tile-workers", str(args.tile_workers),
-                   "--overlap", str(args.overlap), "--child", str(scene), str(tile), weights, str(work / f"out_{size}_{tile}")]
+                   "--overlap", str(args.overlap),
+                   "--child", str(scene), str(tile), weights, str(work / f"out_{size}_{tile}")]
             res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
             if res.returncode:
                 print(res.stderr, file=sys.stderr)
