@@ -23,7 +23,6 @@ from torch.profiler import record_function
 
 from satpipe.errors import ConfigError
 from satpipe.geometry.rpc_torch import TorchRPC
-from satpipe.mvs.allocator import release_freed_memory
 from satpipe.mvs.cost_volume import variance_cost_volume
 from satpipe.mvs.features import FeaturePyramid
 from satpipe.mvs.height_correction import HeightCorrection
@@ -130,8 +129,9 @@ class TSSatMVSNet(nn.Module):
                                            step=c.warp_step, degree=c.warp_degree)
         stages = []
         center = sigma = None
-        # without autograd, each stage's volumes are freed, and the heap trimmed, as soon as
-        # they are used: glibc otherwise keeps the gaps they leave resident (satpipe.mvs.allocator)
+        # without autograd, each stage's volumes are freed as soon as they are used; the heap is
+        # trimmed once per tile (satpipe.mvs.inference), not here: a trim inside the pass
+        # returns pages the next stage faults in again, a quarter of the tile's time
         inference = not torch.is_grad_enabled()
         for s, scale in enumerate(SCALES):
             ref_feat = feats[0][s]
@@ -149,13 +149,10 @@ class TSSatMVSNet(nn.Module):
                 volume, covered = variance_cost_volume(ref_feat, [f[s] for f in feats[1:]], fields, hyp,
                                                        chunk=c.plane_chunk, src_masks=[m[s] for m in src_masks])
                 del fields
-            if inference:
-                release_freed_memory()  # the warping's temporaries, before the U-Net's volumes
             with record_function("regularization"):
                 logits = self.regularization[s](volume)
             if inference:
                 del volume  # (B, C, h, w, M): freed now, not when the next stage's volume is made
-                release_freed_memory()
             with record_function("regression"):
                 g = gsd.view(-1, 1, 1, 1)
                 hyp_rel = ((hyp - lo.view(-1, 1, 1, 1)) / g).to(logits.dtype)  # GSD units above lo
