@@ -37,7 +37,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-PRESETS = ("hills", "mountains", "plateau", "valley", "plains", "urban")
+from satpipe.synth.terrain import PRESETS  # noqa: E402
+
 SWITCHES = {"baseline": (False, False, False), "sipm": (True, False, False), "hcm": (False, True, False),
             "full": (True, True, True)}
 LABELS = {"baseline": "baseline (SatMVS UCS-Net, RPC warping)", "sipm": "+SIPM", "hcm": "+HCM",

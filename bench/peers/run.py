@@ -50,6 +50,7 @@ from peer_configs import cars_config, constant_dem, s2p_config  # noqa: E402
 
 from satpipe.evaluation.metrics import threshold_key  # noqa: E402
 from satpipe.geometry.rpc import read_rpc  # noqa: E402
+from satpipe.synth.terrain import PRESETS  # noqa: E402
 
 log = logging.getLogger("peers")
 
@@ -67,7 +68,6 @@ PLEIADES_HEIGHTS = {"pair": (2270.0, 2376.0), "triplet": (80.0, 280.0)}
 
 #: the synthetic scenes: ZY-3-like tri-linear views (±22° fore/aft) with a true DSM; "synth"
 #: is the first one compared, the synth-<preset> scenes one per terrain preset
-PRESETS = ("hills", "mountains", "plateau", "valley", "plains", "urban")
 SYNTH_SETS = {"synth": {"preset": "hills", "seed": 7, "size": 768, "views": 3, "gsd": 2.1},
               **{f"synth-{p}": {"preset": p, "seed": 8100 + i, "size": 512, "views": 3, "gsd": 2.3}
                  for i, p in enumerate(PRESETS)}}

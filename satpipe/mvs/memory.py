@@ -19,8 +19,9 @@ SCALES = (4, 2, 1)
 MIB = 1 << 20
 
 #: fitted by `bench/infer.py --memory-model` over 8 tiles of 256-1024 px, 2-3 views, three
-#: plane sets, after the forward pass began freeing each stage's volume (the fit within 7 % of
-#: every measured peak; docs/benchmarks.md, "## infer")
+#: plane sets, when the forward pass also trimmed the heap after each stage; without those
+#: trims the peaks rose by up to 16 % and these constants times SAFETY still cover every
+#: measured one, the tightest by 5 % (docs/benchmarks.md, "## infer", run 7)
 BYTES_PER_VOXEL = 154.0
 BYTES_PER_PIXEL = 115.0
 FIXED_BYTES = 56.0 * MIB
