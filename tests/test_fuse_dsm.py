@@ -180,13 +180,20 @@ def test_consistency_removes_wrong_heights(marseille, tmp_path):
     h[40:90, 40:90] += 6.0  # a wrong patch in one view
     rpc = load_scene(folder).view("v1").rpc_model()
     write_raster(hdir / "v1.tif", h, rpc=rpc, nodata=NODATA)
-    checked = run_fuse_dsm(folder, tmp_path / "checked", FuseDsmConfig(heights_dir=str(hdir)))
+    checked = run_fuse_dsm(folder, tmp_path / "checked", FuseDsmConfig(heights_dir=str(hdir), min_view_share=0.0))
     unchecked = run_fuse_dsm(folder, tmp_path / "unchecked", FuseDsmConfig(heights_dir=str(hdir), min_views=0))
     assert checked["stats"]["removed_consistency"] >= 0.9 * 2500 * 0.5  # most of the patch (half lands in the AOI)
     assert unchecked["stats"]["removed_consistency"] == 0
     err_checked = _check_accuracy(tmp_path / "checked" / "dsm.tif", surface)[0]
     dsm, gt, _ = _truth(tmp_path / "unchecked" / "dsm.tif", surface)
     assert np.nanmax(np.abs(dsm - gt)) > 5.0 > err_checked
+    # by default the view that is wrong there vetoes the others' heights too: a hole, no error
+    strict = run_fuse_dsm(folder, tmp_path / "strict", FuseDsmConfig(heights_dir=str(hdir)))
+    dsm, gt, in_aoi = _truth(tmp_path / "strict" / "dsm.tif", surface)
+    valid = np.isfinite(dsm)
+    assert np.abs(dsm - gt)[valid].max() < 1.0
+    assert strict["stats"]["removed_consistency"] > 2 * checked["stats"]["removed_consistency"]
+    assert 0.5 < valid[in_aoi].mean() < 0.9
 
 
 def test_confidence_threshold(marseille, tmp_path):

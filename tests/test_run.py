@@ -50,6 +50,10 @@ def root(tmp_path_factory):
         tile = 64
         overlap = 16
         device = "cpu"
+
+        [fuse_dsm]
+        # random weights: views that disagree everywhere; keep what any two agree on
+        min_view_share = 0.0
         """))
     (root / "runs").mkdir()
     return root

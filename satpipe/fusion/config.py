@@ -30,6 +30,10 @@ class FuseDsmConfig:
     points: Literal["none", "las", "laz", "ply"] = "none"
     #: other views a pixel must agree with; None: 1 (0 when there is a single view)
     min_views: int | None = None
+    #: consistency: share of the other views holding a height where a pixel projects that must
+    #: agree with it, on top of min_views (0.6: most of them, i.e. every one of two, two of
+    #: three, three of four or five; 0: min_views alone; 1: every view that reaches it)
+    min_view_share: float = 0.6
     #: consistency: largest round-trip reprojection error, in reference pixels
     max_reprojection_px: float = 1.0
     #: consistency: largest height difference, in multiples of the GSD
@@ -56,6 +60,7 @@ class FuseDsmConfig:
                 raise ConfigError(f"config key {key!r}: {what}, got {getattr(self, key)!r}")
 
         need(self.resolution is None or self.resolution > 0, "resolution", "must be > 0 metres")
+        need(0.0 <= self.min_view_share <= 1.0, "min_view_share", "must be in [0, 1]")
         need(self.gaussian_sigma_cells > 0, "gaussian_sigma_cells", "must be > 0")
         need(0 <= self.gaussian_radius_cells <= 16, "gaussian_radius_cells", "must be in 0..16")
         need(0 <= self.fill_holes <= 1000, "fill_holes", "must be in 0..1000 cells")

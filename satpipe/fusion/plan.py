@@ -195,7 +195,8 @@ def plan_fusion(scene, config: FuseDsmConfig, work_dir: str | Path) -> FusionPla
         raise GeometryError("the height maps' footprints do not reach the scene's area of interest")
     grid = DSMGrid.aligned(crs.to_wkt(), bounds, resolution)
     tiles = plan_tiles(grid, config.tile_size, tile_margin(config))
-    thresholds = ConsistencyThresholds(config.max_reprojection_px, config.max_height_diff_gsd * gsd, min_views)
+    thresholds = ConsistencyThresholds(config.max_reprojection_px, config.max_height_diff_gsd * gsd, min_views,
+                                        config.min_view_share)
     log.info("fusing %d height map(s) into a %d x %d DSM at %g m in %s, %d tile(s)", len(maps), grid.width,
              grid.height, resolution, crs.name, len(tiles))
     return FusionPlan(config, maps, list(scene.view_ids), grid, tiles, hmin, hmax, gsd, thresholds,

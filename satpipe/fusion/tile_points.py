@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from satpipe.fusion.consistency import consistent_view_counts
+from satpipe.fusion.consistency import passes_consistency, view_agreement
 from satpipe.fusion.tiles import Tile
 from satpipe.geometry.footprint import densify_ring, image_window, window_intersection
 
@@ -83,8 +83,8 @@ def tile_points(plan, tile: Tile) -> TilePoints:
             sel = sel[good]
         if thr.min_views > 0 and sel.size:
             others = [w for j, w in windows.items() if j != k]
-            counts = consistent_view_counts(win.rpc, col[sel], row[sel], h[sel], lon[sel], lat[sel], others, thr)
-            good = counts >= thr.min_views
+            agree, votes = view_agreement(win.rpc, col[sel], row[sel], h[sel], lon[sel], lat[sel], others, thr)
+            good = passes_consistency(agree, votes, thr)
             stats["removed_consistency"] += int((core[sel] & ~good).sum())
             sel = sel[good]
         view = np.full(sel.size, plan.maps[k].view_index, dtype=np.int32)
