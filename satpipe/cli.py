@@ -192,19 +192,22 @@ def infer_cmd(scene, outdir, pairs, weights, tile, overlap, device, slope_maps, 
 @click.option("--points", type=click.Choice(["las", "laz", "ply"]), default=None, help="Also write the point cloud.")
 @click.option("--min-views", type=int, default=None,
               help="Other views a pixel must agree with (default 1; 0 with a single view).")
+@click.option("--min-view-share", type=float, default=None, metavar="F",
+              help="Share of the other views holding a height where a pixel projects that must agree with "
+                   "it (default 0.6: both of two, two of three; 0: --min-views alone).")
 @click.option("--scheduler", default=None, help="serial (default), local[:N] or tcp://HOST:PORT.")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing result.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file with fuse-dsm options (command-line flags win).")
 def fuse_dsm_cmd(scene, outdir, heights_dir, resolution, crs, aggregate, fill_holes, points, min_views,
-                 scheduler, overwrite, config_file) -> None:
+                 min_view_share, scheduler, overwrite, config_file) -> None:
     """Fuse per-view height maps into a GeoTIFF DSM and a point cloud."""
     from satpipe.config import load_config
     from satpipe.pipelines.fuse_dsm import FuseDsmConfig, run_fuse_dsm
 
     overrides = dict(heights_dir=heights_dir, resolution=resolution, crs=crs, aggregate=aggregate,
-                     fill_holes=fill_holes, points=points, min_views=min_views, scheduler=scheduler,
-                     overwrite=overwrite or None)
+                     fill_holes=fill_holes, points=points, min_views=min_views, min_view_share=min_view_share,
+                     scheduler=scheduler, overwrite=overwrite or None)
     config = load_config(FuseDsmConfig, config_file, overrides)
     manifest = run_fuse_dsm(scene, outdir, config)
     grid, stats = manifest["grid"], manifest["stats"]

@@ -194,6 +194,12 @@ def test_consistency_removes_wrong_heights(marseille, tmp_path):
     assert np.abs(dsm - gt)[valid].max() < 1.0
     assert strict["stats"]["removed_consistency"] > 2 * checked["stats"]["removed_consistency"]
     assert 0.5 < valid[in_aoi].mean() < 0.9
+    # the same from the command line; a share outside [0, 1] is refused
+    assert _cli("fuse-dsm", folder, "--heights", hdir, "--out", tmp_path / "cli", "--min-view-share", "0") == 0
+    assert "min_view_share = 0.0" in (tmp_path / "cli" / "config.toml").read_text()
+    assert (tmp_path / "cli" / "dsm.tif").read_bytes() == (tmp_path / "checked" / "dsm.tif").read_bytes()
+    assert _cli("fuse-dsm", folder, "--out", tmp_path / "bad", "--min-view-share", "1.5") == 2
+    assert not (tmp_path / "bad" / "dsm.tif").exists()
 
 
 def test_confidence_threshold(marseille, tmp_path):
