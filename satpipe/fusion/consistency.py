@@ -55,8 +55,9 @@ def view_agreement(ref_rpc, col: np.ndarray, row: np.ndarray, h: np.ndarray, lon
         with np.errstate(invalid="ignore"):
             c_o, r_o = other.rpc.projection(wrap_longitude(lon, other.rpc.lon_offset), lat, h)  # (N,)
             h_o = other.sample(c_o, r_o)  # (N,) NaN where the other view has no height
-            votes += np.isfinite(h_o)
-            seen = np.flatnonzero(np.isfinite(h_o) & (np.abs(h_o - h) <= thresholds.max_height_diff_m))
+            has_height = np.isfinite(h_o)
+            votes += has_height
+            seen = np.flatnonzero(has_height & (np.abs(h_o - h) <= thresholds.max_height_diff_m))
             if seen.size == 0:
                 continue
             lon_o, lat_o = other.rpc.localization(c_o[seen], r_o[seen], h_o[seen], on_fail="nan")
