@@ -143,6 +143,51 @@ def test_shipped_weights_recover_the_terrain(tmp_path, caplog):
 
 
 @pytest.mark.slow
+def test_ground_no_source_images_gets_no_height(tmp_path):
+    """A fore view images ground beyond the other views' footprints: no height there, not a guess.
+
+    Checked against the truth: where the reference's true ground point falls outside every
+    source image, the shipped network finds the nearest height some source still sees;
+    the first-stage coverage test (model.coverage_planes) leaves those pixels empty.
+    """
+    if not default_weights_path().exists():
+        pytest.skip("no shipped weights yet")
+    from satpipe.pipelines.synth import run_synth
+    from satpipe.synth.scene import SceneConfig
+
+    folder = tmp_path / "scene"
+    run_synth(None, folder, SceneConfig(preset="hills", seed=778, size=192, gsd=2.3))
+    scene = load_scene(folder)
+    ref, srcs = scene.views[0], scene.views[1:]
+    with rasterio.open(scene.product_path("gt_heights", ref.id)) as ds:
+        gt = ds.read(1).astype(np.float64)
+    rows, cols = np.nonzero(np.isfinite(gt))
+    lon, lat = ref.rpc_model().localization(cols.astype(float), rows.astype(float), gt[rows, cols])
+    imaged = np.zeros(gt.shape, bool)  # the true ground point lies inside some source image
+    for s in srcs:
+        c, r = s.rpc_model().projection(lon, lat, gt[rows, cols])
+        inside = (c >= -0.5) & (c <= s.width - 0.5) & (r >= -0.5) & (r <= s.height - 0.5)
+        imaged[rows[inside], cols[inside]] = True
+    outside = np.isfinite(gt) & ~imaged
+    assert outside.sum() > 500  # a band along the scene's edge
+    pairs = save_pairs([Pair(ref.id, [Source(s.id) for s in srcs])], tmp_path / "pairs.json")
+    valid = {}
+    for name, planes in (("tested", 3), ("untested", -1)):
+        out = tmp_path / name
+        run_infer([folder], out, InferConfig(tile=192, device="cpu", pairs=str(pairs),
+                                             model={"coverage_planes": planes}))
+        with rasterio.open(load_scene(out).product_path("heights", ref.id)) as ds:
+            h = ds.read(1)
+        valid[name] = np.isfinite(h)
+        if name == "tested":
+            err = np.abs(h - gt)[valid[name] & imaged]
+            assert np.median(err) < 1.0
+    assert valid["untested"][outside].mean() > 0.4  # without the test: 57 % of them hold a guess
+    assert valid["tested"][outside].mean() < 0.05  # with it: 0.6 %
+    assert valid["tested"][imaged].mean() > 0.97  # 98.1 %
+
+
+@pytest.mark.slow
 def test_dask_scheduler_gives_the_same_heights(scene_dir, weights, tmp_path):
     calls = []
     cfg = dict(weights=str(weights), tile=48, overlap=16, device="cpu", threads=1, max_sources=1)

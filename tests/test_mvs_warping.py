@@ -4,7 +4,7 @@ import numpy as np
 import torch
 
 from satpipe.geometry.rpc_torch import TorchRPC
-from satpipe.mvs.cost_volume import variance_cost_volume
+from satpipe.mvs.cost_volume import seen_around, variance_cost_volume
 from satpipe.mvs.warping import build_warp_fields, exact_source_coords, stage_pixel_grid, warp_features
 from tests.mvs_testkit import make_rpc, render
 
@@ -65,9 +65,10 @@ def test_cost_volume_is_lowest_at_the_true_height():
                                  torch.tensor([1200.0], dtype=F64))
     offsets = torch.arange(-20.0, 21.0, 4.0, dtype=F64)  # 11 hypotheses around the truth
     heights = torch.from_numpy(ref_h)[None, None] + offsets.view(1, -1, 1, 1)
-    vol, covered = variance_cost_volume(torch.from_numpy(ref_img)[None, None],
-                                        [torch.from_numpy(src_img)[None, None]], [field], heights, chunk=4)
-    assert vol.shape == (1, 1, size, size, 11)
+    vol, seen = variance_cost_volume(torch.from_numpy(ref_img)[None, None],
+                                     [torch.from_numpy(src_img)[None, None]], [field], heights, chunk=4)
+    assert vol.shape == (1, 1, size, size, 11) and seen.shape == vol.shape
+    covered = seen.any(dim=-1)
     assert covered.float().mean() > 0.6
     assert vol.min() >= -1e-6  # a variance, also at the window borders
     with torch.no_grad():  # the in-place path gives the same volume
@@ -95,14 +96,29 @@ def test_source_mask_and_unseen_voxels_are_neutral():
     assert valid.sum() < 0.7 * valid_all.sum() and (warped[valid.expand_as(warped) == 0] == 0).all()
     heights = torch.from_numpy(ref_h)[None, None] + torch.tensor([-8.0, 0.0, 8.0], dtype=F64).view(1, -1, 1, 1)
     with torch.no_grad():
-        vol, covered = variance_cost_volume(torch.from_numpy(ref_img)[None, None],
-                                            [torch.from_numpy(src_img)[None, None]], [field], heights,
-                                            src_masks=[mask])
+        vol, seen = variance_cost_volume(torch.from_numpy(ref_img)[None, None],
+                                         [torch.from_numpy(src_img)[None, None]], [field], heights,
+                                         src_masks=[mask])
+    covered = seen.any(dim=-1)
     assert covered.float().mean() < 0.8
     # a pixel no source sees at any hypothesis gets one neutral (non-zero) cost everywhere
     unseen = ~covered[0, 0]
     col = vol[0, 0][unseen]  # (n, 3)
     assert unseen.any() and (col > 0).all() and torch.allclose(col, col[:, :1].expand_as(col))
+
+
+def test_a_likeliest_plane_next_to_unseen_planes_is_not_covered():
+    """seen_around: every plane within the radius of the likeliest one must be seen."""
+    seen = torch.ones(1, 1, 1, 4, 8, dtype=torch.bool)  # four pixels, eight planes
+    seen[0, 0, 0, 1, :3] = False  # pixel 1: planes 0-2 unseen
+    seen[0, 0, 0, 2, 7] = False  # pixel 2: the top plane unseen
+    seen[0, 0, 0, 3] = False  # pixel 3: nothing seen
+    plane = torch.tensor([[[[7, 4, 4, 4]]]])
+    assert seen_around(seen, plane, 1).tolist() == [[[[True, True, True, False]]]]
+    assert seen_around(seen, plane, 2).tolist() == [[[[True, False, True, False]]]]
+    assert seen_around(seen, plane, 3).tolist() == [[[[True, False, False, False]]]]
+    assert seen_around(seen, plane, 0).tolist() == [[[[True, True, True, False]]]]
+    assert seen_around(seen, plane, -1).all()
 
 
 def test_blocked_inplace_cost_volume_matches_the_autograd_path(monkeypatch):
@@ -134,13 +150,14 @@ def test_blocked_inplace_cost_volume_matches_the_autograd_path(monkeypatch):
     offsets = torch.linspace(-60.0, 60.0, 12, dtype=F64)
     heights = torch.from_numpy(ref_h)[None, None] + offsets.view(1, -1, 1, 1)
     heights[..., : size // 4, : size // 4] += 400.0  # a corner no source sees at any hypothesis
-    expected, covered = variance_cost_volume(ref_feat, feats, fields, heights, chunk=5, src_masks=masks)
-    assert not covered.all() and covered.float().mean() > 0.5
+    expected, seen = variance_cost_volume(ref_feat, feats, fields, heights, chunk=5, src_masks=masks)
+    covered = seen.any(dim=-1)
+    assert not covered.all() and covered.float().mean() > 0.5 and not seen[covered.unsqueeze(-1).expand_as(seen)].all()
     monkeypatch.setattr(cv, "BLOCK_VOXELS", 7 * size)  # blocks of a row or two, ragged at the ends
     with torch.inference_mode():
-        fast, fast_covered = variance_cost_volume(ref_feat, feats, fields, heights, chunk=5, src_masks=masks)
+        fast, fast_seen = variance_cost_volume(ref_feat, feats, fields, heights, chunk=5, src_masks=masks)
     assert fast.is_contiguous(memory_format=torch.channels_last_3d)
-    assert torch.equal(fast_covered, covered)
+    assert torch.equal(fast_seen, seen)
     assert torch.allclose(fast, expected.detach(), rtol=1e-5, atol=1e-6)
 
 

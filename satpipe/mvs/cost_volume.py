@@ -27,13 +27,13 @@ BLOCK_VOXELS = 1 << 16
 def variance_cost_volume(ref_feat: torch.Tensor, src_feats: list[torch.Tensor], fields: list[WarpField],
                          heights: torch.Tensor, chunk: int = 16,
                          src_masks: list[torch.Tensor | None] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cost volume (B, C, h, w, M) float32 (channels-last memory) and coverage (B, 1, h, w) bool.
+    """Cost volume (B, C, h, w, M) float32 (channels-last memory) and coverage (B, 1, h, w, M) bool.
 
     ref_feat: (B, C, h, w). src_feats[i]: (B, C, hs_i, ws_i), the features of the source
     window fields[i] maps into. heights: (B, M, h, w) hypotheses in metres, float64.
     src_masks[i]: optional (B, 1, hs_i, ws_i), 1 where source window i holds image pixels.
     The hypothesis axis is last so that 3D convolutions see large leading dimensions (fast
-    CPU kernels). A pixel is covered when at least one source sees it at some hypothesis.
+    CPU kernels). The coverage says which voxels at least one source sees.
     """
     B, C, h, w = ref_feat.shape
     M = heights.shape[1]
@@ -58,10 +58,26 @@ def variance_cost_volume(ref_feat: torch.Tensor, src_feats: list[torch.Tensor], 
             count = _block_variance(ref_all[:, :, r0:r1], ref_sq_all[:, :, r0:r1], src_feats,
                                     [f.rows(r0, r1) for f in fields], hyp, masks, out, block, inplace)
             seen[block] = count > 1.5
-    covered = seen.any(dim=-1)
     if not bool(seen.all()):
         out = _fill_unseen(out, seen, inplace)
-    return out, covered
+    return out, seen
+
+
+def seen_around(seen: torch.Tensor, plane: torch.Tensor, radius: int) -> torch.Tensor:
+    """(B, 1, h, w) bool: every hypothesis within `radius` planes of `plane` is seen by a source.
+
+    seen: (B, 1, h, w, M) the cost volume's coverage; plane: (B, 1, h, w) integer index of a
+    pixel's likeliest hypothesis. A pixel whose likeliest height lies next to heights no
+    source sees was decided by the edge of the sources' coverage, not by a match: typically
+    ground outside every source's footprint, where the estimate slides to the nearest height
+    at which some source still sees the ray. radius < 0: every pixel passes.
+    """
+    if radius < 0:
+        return torch.ones_like(plane, dtype=torch.bool)
+    M = seen.shape[-1]
+    offset = torch.arange(M, device=seen.device).view(1, 1, 1, 1, M) - plane.unsqueeze(-1)
+    near = offset.abs() <= radius  # (B, 1, h, w, M)
+    return ~(near & ~seen).any(dim=-1)
 
 
 def _block_variance(ref: torch.Tensor, ref_sq: torch.Tensor, src_feats: list[torch.Tensor],

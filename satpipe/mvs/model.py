@@ -23,7 +23,7 @@ from torch.profiler import record_function
 
 from satpipe.errors import ConfigError
 from satpipe.geometry.rpc_torch import TorchRPC
-from satpipe.mvs.cost_volume import variance_cost_volume
+from satpipe.mvs.cost_volume import seen_around, variance_cost_volume
 from satpipe.mvs.features import FeaturePyramid
 from satpipe.mvs.height_correction import HeightCorrection
 from satpipe.mvs.hypotheses import MARGIN, first_stage_hypotheses, refined_hypotheses
@@ -54,6 +54,9 @@ class ModelConfig:
     warp_step: int = 32  # warp lattice spacing, full-resolution pixels
     warp_degree: int = 3  # warp polynomial degree in height
     plane_chunk: int = 16  # hypotheses warped at a time
+    # a pixel's height is kept only if sources see every first-stage plane within this many
+    # planes of its likeliest one (-1: no such test)
+    coverage_planes: int = 3
 
     def validate(self) -> None:
         if len(self.planes) != 3 or any(p < 4 or p % 4 for p in self.planes):
@@ -66,6 +69,8 @@ class ModelConfig:
             raise ConfigError("model.range_scale and model.slope_temperature must be positive")
         if self.warp_step < 1 or not 1 <= self.warp_degree <= 6 or self.plane_chunk < 1:
             raise ConfigError("model.warp_step >= 1, 1 <= warp_degree <= 6 and plane_chunk >= 1 are required")
+        if self.coverage_planes < -1:
+            raise ConfigError(f"model.coverage_planes must be >= -1, got {self.coverage_planes}")
 
 
 ARCH_FIELDS = ("feature_channels", "feature_base", "reg_base", "hcm")
@@ -103,8 +108,10 @@ class TSSatMVSNet(nn.Module):
         rpcs: N TorchRPC (B cameras each) valid in those images' pixel coordinates.
         height_range: (B, 2) metres (float64); gsd: (B,) metres (float64).
         Returns {"stages": [per stage: height (GSD units above lo), sigma (GSD units),
-        confidence, covered; stage 1 also at_limit], "height": (B, 1, H, W) metres float64,
-        "confidence": (B, 1, H, W), "covered", "at_limit": (B, 1, H/4, W/4) bool}.
+        confidence, covered; stage 1 also at_limit and seen_around], "height": (B, 1, H, W)
+        metres float64, "confidence": (B, 1, H, W), "covered": (B, 1, H, W) bool, where a source
+        sees the last stage's heights and, around the first stage's likeliest plane, every
+        plane (`coverage_planes`), "at_limit": (B, 1, H/4, W/4) bool}.
         """
         c = self.config
         ref_img = images[0]
@@ -146,8 +153,9 @@ class TSSatMVSNet(nn.Module):
                                              range_scale=c.range_scale, floor_gsd=c.radius_floor_gsd[s - 1])
             with record_function("cost_volume"):
                 fields = [lattice.field(h, w, scale) for lattice in lattices]
-                volume, covered = variance_cost_volume(ref_feat, [f[s] for f in feats[1:]], fields, hyp,
-                                                       chunk=c.plane_chunk, src_masks=[m[s] for m in src_masks])
+                volume, seen = variance_cost_volume(ref_feat, [f[s] for f in feats[1:]], fields, hyp,
+                                                    chunk=c.plane_chunk, src_masks=[m[s] for m in src_masks])
+                covered = seen.any(dim=-1)  # (B, 1, h, w): some source sees the pixel at some height
                 del fields
             with record_function("regularization"):
                 logits = self.regularization[s](volume)
@@ -165,6 +173,8 @@ class TSSatMVSNet(nn.Module):
             if s == 0:  # the most likely plane is one of the two outermost: the range may miss the terrain
                 best = out["prob"].argmax(dim=1, keepdim=True)
                 stages[0]["at_limit"] = (best <= 1) | (best >= c.planes[0] - 2)
+                stages[0]["seen_around"] = seen_around(seen, best, c.coverage_planes)
+            del seen
             center = (lo.view(-1, 1, 1, 1) + g * height_rel.detach().to(torch.float64))
             sigma = g * out["sigma"].detach().to(torch.float64)
         final = stages[-1]
@@ -174,5 +184,8 @@ class TSSatMVSNet(nn.Module):
         for st in stages[:-1]:
             confidence = confidence * F.interpolate(st["confidence"], size=(H, W), mode="bilinear",
                                                     align_corners=False)
+        # covered at the last stage, and the first stage's likeliest height not at a coverage edge
+        covered = final["covered"] & (F.interpolate(stages[0]["seen_around"].to(ref_img.dtype), size=(H, W),
+                                                    mode="nearest") > 0.5)
         return {"stages": stages, "height": center, "confidence": confidence,
-                "covered": final["covered"], "at_limit": stages[0]["at_limit"]}
+                "covered": covered, "at_limit": stages[0]["at_limit"]}
