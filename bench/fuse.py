@@ -68,7 +68,7 @@ def make_scene(folder: Path, size: int) -> None:
     make(folder, size=size, aoi_half_m=0.3 * size * 0.5)
 
 
-def run_one(scene: Path, out: Path, tile: int) -> None:
+def run_one(scene: Path, out: Path, tile: int, outliers: str) -> None:
     """Child process: fuse and print a JSON line with timing and stats (scene "-": imports only)."""
     from satpipe.pipelines.fuse_dsm import FuseDsmConfig, run_fuse_dsm
 
@@ -77,7 +77,7 @@ def run_one(scene: Path, out: Path, tile: int) -> None:
         return
 
     t = time.perf_counter()
-    m = run_fuse_dsm(scene, out, FuseDsmConfig(tile_size=tile, overwrite=True))
+    m = run_fuse_dsm(scene, out, FuseDsmConfig(tile_size=tile, outliers=outliers, overwrite=True))
     seconds = time.perf_counter() - t
     print(json.dumps({"seconds": seconds, "stats": m["stats"], "grid": m["grid"], "tiles": m["tiles"],
                       "peak_rss_mib": _vm_hwm_mib()}))
@@ -91,8 +91,8 @@ def _vm_hwm_mib() -> float:
     raise RuntimeError("no VmHWM in /proc/self/status")
 
 
-def fuse_in_child(scene: Path, out: Path, tile: int) -> dict:
-    proc = subprocess.run([sys.executable, __file__, "--child", str(scene), str(out), str(tile)],
+def fuse_in_child(scene: Path, out: Path, tile: int, outliers: str = "none") -> dict:
+    proc = subprocess.run([sys.executable, __file__, "--child", str(scene), str(out), str(tile), outliers],
                           stdout=subprocess.PIPE, cwd=ROOT, check=False)
     if proc.returncode != 0:
         raise SystemExit(f"fusion child failed ({proc.returncode})")
@@ -105,27 +105,34 @@ def main() -> None:
     ap.add_argument("--grid", type=int, default=2000)
     ap.add_argument("--size", type=int, default=768, help="image side of the small scene (px)")
     ap.add_argument("--tile", type=int, default=256, help="DSM tile side (cells)")
+    ap.add_argument("--outliers", default="radius",
+                    help="comma-separated outlier filters to time, each against the first (default: radius)")
     ap.add_argument("--workdir", default=None)
-    ap.add_argument("--child", nargs=3, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child", nargs=4, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        run_one(Path(args.child[0]), Path(args.child[1]), int(args.child[2]))
+        run_one(Path(args.child[0]), Path(args.child[1]), int(args.child[2]), args.child[3])
         return
+    filters = args.outliers.split(",")
     sys.path.insert(0, str(ROOT))
     work = Path(args.workdir or tempfile.mkdtemp(prefix="satpipe-bench-fuse-"))
     print(f"## whole fusion: 3 views, tiles of {args.tile} cells, serial\n")
-    print("| scene | DSM cells | tiles | points | time (s) | points/s | peak RSS (MiB) |\n|---|---|---|---|---|---|---|")
+    print("| scene | outliers | DSM cells | tiles | points | time (s) | points/s | time vs first filter | peak RSS (MiB) |\n"
+          "|---|---|---|---|---|---|---|---|---|")
     base = fuse_in_child(Path("-"), Path("-"), 0)
-    print(f"| python + imports only | - | - | - | - | - | {base['peak_rss_mib']:.0f} |")
+    print(f"| python + imports only | - | - | - | - | - | - | - | {base['peak_rss_mib']:.0f} |")
     for size in (args.size, 2 * args.size):
         scene = work / f"scene_{size}"
         if not (scene / "scene.json").exists():
             make_scene(scene, size)
-        r = fuse_in_child(scene, work / f"out_{size}", args.tile)
-        g = r["grid"]
-        n = r["stats"]["valid_pixels"]
-        print(f"| 3 x {size}x{size} px | {g['width']}x{g['height']} | {r['tiles']} | {n:,} | {r['seconds']:.2f} | "
-              f"{n / r['seconds']:,.0f} | {r['peak_rss_mib']:.0f} |")
+        first = None
+        for outliers in filters:
+            r = fuse_in_child(scene, work / f"out_{size}_{outliers}", args.tile, outliers)
+            first = first or r["seconds"]
+            g = r["grid"]
+            n = r["stats"]["valid_pixels"]
+            print(f"| 3 x {size}x{size} px | {outliers} | {g['width']}x{g['height']} | {r['tiles']} | {n:,} | "
+                  f"{r['seconds']:.2f} | {n / r['seconds']:,.0f} | {r['seconds'] / first:.2f} | {r['peak_rss_mib']:.0f} |")
 
     print(f"\n## rasterization: {args.points} points into a {args.grid}x{args.grid} grid\n")
     print("| method | points/s | speed vs scipy (same statistic) |\n|---|---|---|")

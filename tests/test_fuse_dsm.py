@@ -212,7 +212,8 @@ def test_confidence_threshold(marseille, tmp_path):
     m = run_fuse_dsm(folder, tmp_path / "out", FuseDsmConfig(confidence_dir=str(tmp_path / "conf"), min_confidence=0.5))
     s = m["stats"]
     assert s["removed_confidence"] > 0.3 * s["valid_pixels"]
-    assert s["kept_points"] == s["valid_pixels"] - s["removed_confidence"] - s["removed_consistency"]
+    assert s["kept_points"] == (s["valid_pixels"] - s["removed_confidence"] - s["removed_consistency"]
+                                - s["removed_outliers"])
     assert _cli("fuse-dsm", folder, "--out", tmp_path / "o2", "--config", _toml(tmp_path, "min_confidence = 0.5")) == 1
 
 

@@ -40,8 +40,9 @@ class FuseDsmConfig:
     max_height_diff_gsd: float = 3.0
     #: drop pixels whose confidence is below this (None: no confidence filter)
     min_confidence: float | None = None
-    #: point-cloud outlier removal (open3d): none, statistical, radius or both
-    outliers: Literal["none", "statistical", "radius", "both"] = "none"
+    #: point-cloud outlier removal (open3d): none, statistical, radius or both; the radius
+    #: filter drops points with too few others near them (isolated heights, mostly at walls)
+    outliers: Literal["none", "statistical", "radius", "both"] = "radius"
     outlier_neighbors: int = 16
     outlier_std_ratio: float = 2.0
     #: radius filter: neighbourhood radius in DSM cells and the neighbours it must hold
