@@ -188,3 +188,20 @@ def test_float32_field_and_the_all_inside_shortcut():
     assert warped_nan[0, :, 3, 4, 1].abs().sum() == 0
     keep = valid.expand_as(warped) > 0
     assert torch.equal(warped_nan[keep], warped[keep])
+
+
+def test_complex_horner_gives_the_real_polynomials_to_the_bit():
+    size = 64
+    ref, src = _pair(size)
+    tr, ts = TorchRPC.from_models(ref), TorchRPC.from_models(src)
+    (field,) = build_warp_fields(tr, [ts], [(size, size)], size // 2, size // 2, 2, torch.tensor([800.0], dtype=F64),
+                                 torch.tensor([1200.0], dtype=F64))
+    heights = torch.rand(1, size // 2, size // 2, 5, dtype=F64) * 400 + 800
+    for f in (field, field.to(torch.float32)):
+        t = ((heights - f.mid.view(-1, 1, 1, 1)) / f.half.view(-1, 1, 1, 1)).to(f.coef.dtype).unsqueeze(-1)
+        expected = torch.zeros(*heights.shape, 2, dtype=f.coef.dtype)
+        for k in range(f.coef.shape[1] - 1, -1, -1):  # (B, h, w, M, 2), one coordinate at a time
+            expected = expected * t + f.coef[:, k].unsqueeze(3)
+        got = f.grid(heights)
+        assert got.shape == expected.shape and got.dtype == f.coef.dtype
+        assert torch.equal(got, expected)

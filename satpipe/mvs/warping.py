@@ -26,6 +26,8 @@ import torch.nn.functional as F
 from satpipe.geometry.rpc_torch import TorchRPC
 
 _F64 = torch.float64
+#: a normalised sampling position far outside every window (zero padding gives exact zeros there)
+_FAR = complex(4.0, 4.0)
 
 
 def stage_pixel_grid(h: int, w: int, scale: float, device=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -57,12 +59,25 @@ class WarpField:
 
     def grid(self, heights: torch.Tensor) -> torch.Tensor:
         """(B, h, w, M) heights in metres, float64 -> normalised source (gx, gy): (B, h, w, M, 2) in coef's dtype."""
-        t = ((heights - self.mid.view(-1, 1, 1, 1)) / self.half.view(-1, 1, 1, 1)).to(self.coef.dtype).unsqueeze(-1)
-        deg = self.coef.shape[1] - 1
-        g = self.coef[:, deg].unsqueeze(3) * t
+        return torch.view_as_real(self.complex_grid(heights))
+
+    def complex_grid(self, heights: torch.Tensor) -> torch.Tensor:
+        """The grid of `grid` as (B, h, w, M) complex numbers gx + i gy (the same memory).
+
+        Horner's scheme on complex coefficients gives each position's two coordinates in
+        one pass over long contiguous rows; with a trailing axis of 2 broadcast against
+        (B, h, w, 1, 2) coefficients, the element-wise kernels would run inner loops two
+        elements long, about four times slower. t is real (its imaginary part 0), so each
+        complex product is the two real products exactly: the same values to the bit.
+        """
+        c = torch.view_as_complex(self.coef)  # (B, degree + 1, h, w)
+        # converted once: a real operand would be converted again by every product
+        t = ((heights - self.mid.view(-1, 1, 1, 1)) / self.half.view(-1, 1, 1, 1)).to(c.dtype)
+        deg = c.shape[1] - 1
+        g = c[:, deg].unsqueeze(3) * t
         for k in range(deg - 1, 0, -1):  # Horner, in place on the fresh g
-            g.add_(self.coef[:, k].unsqueeze(3)).mul_(t)
-        return g.add_(self.coef[:, 0].unsqueeze(3))
+            g.add_(c[:, k].unsqueeze(3)).mul_(t)
+        return g.add_(c[:, 0].unsqueeze(3))
 
     def to(self, dtype: torch.dtype) -> "WarpField":
         """The field with its coefficients in `dtype`: float32 suffices for sampling.
@@ -165,20 +180,23 @@ def warp_features(src_feat: torch.Tensor, field: WarpField, heights: torch.Tenso
     """
     B, C = src_feat.shape[:2]
     _, h, w, M = heights.shape
-    g = field.grid(heights).to(src_feat.dtype)  # (B, h, w, M, 2)
+    gc = field.complex_grid(heights)  # (B, h, w, M) complex: gx + i gy
+    if gc.dtype != src_feat.dtype.to_complex():
+        gc = gc.to(src_feat.dtype.to_complex())
+    g = torch.view_as_real(gc)  # (B, h, w, M, 2), the same memory
     lo, hi = torch.aminmax(g)  # NaN makes both NaN, and the test below False
     if src_mask is None and bool(lo >= -1.0) and bool(hi <= 1.0):
         out = F.grid_sample(src_feat, g.view(B, h, w * M, 2), mode="bilinear", padding_mode="zeros",
                             align_corners=False)
         return out.view(B, C, h, w, M), None
-    valid = (g.abs() <= 1.0).all(dim=-1)  # NaN compares False
+    valid = torch.maximum(g[..., 0].abs(), g[..., 1].abs()) <= 1.0  # NaN compares False
     # points outside (and NaN) go far outside, where zero padding gives exact zeros
-    g.masked_fill_(~valid.unsqueeze(-1), 4.0)
+    gc.masked_fill_(~valid, _FAR)
     if src_mask is not None:
         inside = F.grid_sample(src_mask, g.view(B, h, w * M, 2), mode="bilinear", padding_mode="zeros",
                                align_corners=False)
         valid &= inside.view(B, h, w, M) > 0.5
-        g.masked_fill_(~valid.unsqueeze(-1), 4.0)
+        gc.masked_fill_(~valid, _FAR)
     out = F.grid_sample(src_feat, g.view(B, h, w * M, 2), mode="bilinear", padding_mode="zeros",
                         align_corners=False)
     return out.view(B, C, h, w, M), valid.unsqueeze(1).to(src_feat.dtype)
