@@ -334,3 +334,24 @@ def test_fewer_tile_workers_where_memory_holds_fewer_tiles():
     assert planned[0][0].w == 256 and workers == 2
     _, workers = _fit_memory(256, plan, plan(256), planes, 0.0, "img.tif", 1)
     assert workers == 1
+
+
+def test_each_refined_stage_searches_its_own_range_scale(scene_dir, tmp_path, monkeypatch):
+    import satpipe.mvs.model as model_module
+
+    torch.manual_seed(0)
+    weights = save_weights(TSSatMVSNet(ModelConfig(**SMALL, range_scale=[2.0, 1.25])).eval(), tmp_path / "w.pt")
+    seen, original = [], model_module.refined_hypotheses
+
+    def recording(*args, **kwargs):
+        seen.append((args[5], kwargs["range_scale"]))  # (planes: 8 at stage 2, 4 at stage 3, scale)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(model_module, "refined_hypotheses", recording)
+    run_infer([scene_dir], tmp_path / "out", InferConfig(weights=str(weights), tile=48, overlap=16, device="cpu",
+                                                         range_prepass=0))
+    assert set(seen) == {(8, 2.0), (4, 1.25)}
+    seen.clear()  # the infer config's [model] table wins over the weights' own setting
+    run_infer([scene_dir], tmp_path / "out2", InferConfig(weights=str(weights), tile=48, overlap=16, device="cpu",
+                                                          range_prepass=0, model={"range_scale": 1.5}))
+    assert set(seen) == {(8, 1.5), (4, 1.5)}

@@ -168,3 +168,17 @@ def test_regularization_inference_path_matches_autograd_path():
     with torch.inference_mode():
         fast = reg(vol.clone())
     assert torch.allclose(fast, expected.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_range_scale_one_number_or_one_per_refined_stage():
+    from satpipe.config import from_dict
+    from satpipe.errors import ConfigError
+    from satpipe.mvs.model import ModelConfig
+
+    both = from_dict(ModelConfig, {"range_scale": 2.0})
+    assert (both.stage_range_scale(1), both.stage_range_scale(2)) == (2.0, 2.0)
+    split = from_dict(ModelConfig, {"range_scale": [2.0, 1.5]})
+    assert (split.stage_range_scale(1), split.stage_range_scale(2)) == (2.0, 1.5)
+    for bad in ([2.0, -1.0], [2.0], [1.0, 1.0, 1.0], 0.0):
+        with pytest.raises(ConfigError, match="range_scale"):
+            from_dict(ModelConfig, {"range_scale": bad})

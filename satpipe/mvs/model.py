@@ -49,7 +49,8 @@ class ModelConfig:
     hcm: bool = True
     slope_loss: bool = True
     slope_temperature: float = 1.0  # GSD units
-    range_scale: float = 1.5  # stages 2-3 half-range = range_scale * sigma
+    # stages 2-3 half-range = range_scale * sigma: one number for both, or [stage 2, stage 3]
+    range_scale: float | list[float] = 1.5
     radius_floor_gsd: list[float] = field(default_factory=lambda: [4.0, 1.0])  # stages 2, 3
     warp_step: int = 32  # warp lattice spacing, full-resolution pixels
     warp_degree: int = 3  # warp polynomial degree in height
@@ -58,6 +59,12 @@ class ModelConfig:
     # planes of its likeliest one (-1: no such test)
     coverage_planes: int = 3
 
+    def stage_range_scale(self, stage: int) -> float:
+        """range_scale of refined stage `stage` (1: the second stage, 2: the third)."""
+        if isinstance(self.range_scale, list):
+            return self.range_scale[stage - 1]
+        return self.range_scale
+
     def validate(self) -> None:
         if len(self.planes) != 3 or any(p < 4 or p % 4 for p in self.planes):
             raise ConfigError(f"model.planes must be three multiples of 4 (>= 4), got {self.planes}")
@@ -65,8 +72,10 @@ class ModelConfig:
             raise ConfigError("model.radius_floor_gsd must be two positive numbers (stages 2 and 3)")
         if self.feature_channels < 1 or self.reg_base < 1 or self.feature_base < 1:
             raise ConfigError("model channel counts must be positive")
-        if self.range_scale <= 0 or self.slope_temperature <= 0:
-            raise ConfigError("model.range_scale and model.slope_temperature must be positive")
+        scales = self.range_scale if isinstance(self.range_scale, list) else [self.range_scale] * 2
+        if len(scales) != 2 or any(r <= 0 for r in scales) or self.slope_temperature <= 0:
+            raise ConfigError("model.range_scale (one number or two, for stages 2 and 3) and "
+                              "model.slope_temperature must be positive")
         if self.warp_step < 1 or not 1 <= self.warp_degree <= 6 or self.plane_chunk < 1:
             raise ConfigError("model.warp_step >= 1, 1 <= warp_degree <= 6 and plane_chunk >= 1 are required")
         if self.coverage_planes < -1:
@@ -150,7 +159,8 @@ class TSSatMVSNet(nn.Module):
                     center_up = F.interpolate(center, size=(h, w), mode="bilinear", align_corners=False)
                     sigma_up = F.interpolate(sigma, size=(h, w), mode="bilinear", align_corners=False)
                     hyp = refined_hypotheses(center_up, sigma_up, lo, hi, gsd, c.planes[s], sipm=c.sipm,
-                                             range_scale=c.range_scale, floor_gsd=c.radius_floor_gsd[s - 1])
+                                             range_scale=c.stage_range_scale(s),
+                                             floor_gsd=c.radius_floor_gsd[s - 1])
             with record_function("cost_volume"):
                 fields = [lattice.field(h, w, scale) for lattice in lattices]
                 volume, seen = variance_cost_volume(ref_feat, [f[s] for f in feats[1:]], fields, hyp,
