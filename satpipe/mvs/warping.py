@@ -180,9 +180,7 @@ def warp_features(src_feat: torch.Tensor, field: WarpField, heights: torch.Tenso
     """
     B, C = src_feat.shape[:2]
     _, h, w, M = heights.shape
-    gc = field.complex_grid(heights)  # (B, h, w, M) complex: gx + i gy
-    if gc.dtype != src_feat.dtype.to_complex():
-        gc = gc.to(src_feat.dtype.to_complex())
+    gc = field.complex_grid(heights).to(src_feat.dtype.to_complex())  # (B, h, w, M) complex: gx + i gy
     g = torch.view_as_real(gc)  # (B, h, w, M, 2), the same memory
     lo, hi = torch.aminmax(g)  # NaN makes both NaN, and the test below False
     if src_mask is None and bool(lo >= -1.0) and bool(hi <= 1.0):
