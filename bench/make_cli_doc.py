@@ -82,7 +82,8 @@ WRITES = {
     "train": "OUT/`config.toml`, `train_log.jsonl`, `metrics.jsonl`, `checkpoints/last.pt`, `weights.pt`, "
              "`summary.json` (last).",
     "synth": "OUT/`images/<id>.tif` (uint16, RPC in the tags) and `.rpc`, `gt/dsm.tif` (the exact DSM), "
-             "`gt/heights/<id>.tif` (the exact height of every pixel of every view), `config.toml`, "
+             "`gt/heights/<id>.tif` (the exact height of every pixel of every view), "
+             "`gt/visible_views.tif` (how many views see each DSM cell, occlusions included), `config.toml`, "
              "`scene.json` (last).",
     "synth dataset": "OUT/`train/`, `val/`, `test/` in the WHU-TLC layout (PNG images, PFM heights, `.rpc` "
                      "cameras) and a manifest.",
@@ -187,6 +188,10 @@ EXAMPLES = [
     Example("evaluate", "Only where at least two views see the ground (stereo's reach; completeness there).",
             f"satpipe evaluate fuse-dsm/dsm.tif {TRUTH} --mask fuse-dsm/dsm_views.tif --mask-min 2 "
             "--out evaluate-seen"),
+    Example("evaluate", "Only where at least two views truly see the ground (a synthetic scene's truth, "
+            "occlusions included, the same for every tool).",
+            f"satpipe evaluate fuse-dsm/dsm.tif {TRUTH} --mask example/gt/visible_views.tif --mask-min 2 "
+            "--out evaluate-visible"),
     Example("run", "Crop to evaluate in one command, each stage in its own folder under `run/`.",
             f"satpipe run {VIEWS} {AOI} --truth {TRUTH} --out run"),
     Example("run", "What a rerun would do: every stage cached.", "satpipe run run/config.toml --dry-run"),

@@ -258,6 +258,43 @@ def _refine(s_hi, s_lo, cc, cr, heights, hmid, hhalf, iterations):
     return np.clip(s_star, np.minimum(s_lo, s_hi), np.maximum(s_lo, s_hi))
 
 
+class LineOfSightTracer:
+    """First surface hits of an image's lines of sight over a height grid.
+
+    What `render_view` sees, for any image positions: the same ray lattice, clearance maps,
+    marching and refinement, so a traced position and a rendered pixel agree.
+    height_range: the marching range (default: the terrain's min and max, 1 m beyond).
+    """
+
+    def __init__(self, rpc: RPCModel, width: int, height: int, grid: HeightGrid, *,
+                 settings: RenderSettings | None = None, height_range: tuple[float, float] | None = None):
+        self.settings = settings or RenderSettings()
+        self.grid = grid
+        z = grid.heights
+        if height_range is None:
+            height_range = (float(np.nanmin(z)) - 1.0, float(np.nanmax(z)) + 1.0)
+        hlo, hhi = height_range
+        self.lattice = RayLattice(rpc, width, height, grid, hlo, hhi, self.settings.ray_lattice)
+        self.levels = [ClearanceMap(z, b) for b in self.settings.blocks]
+
+    def first_hits(self, cols: np.ndarray, rows: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Rays of image positions (cols, rows) (N,) -> (idx, ci, ri, h) of those that hit.
+
+        idx: (K,) indices of the rays that meet the terrain; ci, ri: (K,) grid column and
+        row of the hit (cell-centre coordinates); h: (K,) its height.
+        """
+        lat = self.lattice
+        z = self.grid.heights
+        coef_c, coef_r = lat.pixels(np.asarray(cols, dtype=np.float64), np.asarray(rows, dtype=np.float64))
+        s_hi, s_lo, hit = _march_tile(coef_c, coef_r, z, self.levels, lat.hmid, lat.hhalf, self.grid.cell,
+                                      self.settings)
+        idx = np.flatnonzero(hit)
+        s_star = _refine(s_hi[idx], s_lo[idx], coef_c[idx], coef_r[idx], z, lat.hmid, lat.hhalf,
+                         self.settings.refine_iterations)
+        return idx, _cubic(coef_c[idx], s_star), _cubic(coef_r[idx], s_star), lat.hmid + s_star * lat.hhalf
+
+
 def render_view(rpc: RPCModel, width: int, height: int, grid: HeightGrid, radiance: np.ndarray, *,
                 settings: RenderSettings | None = None,
                 height_range: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -266,36 +303,23 @@ def render_view(rpc: RPCModel, width: int, height: int, grid: HeightGrid, radian
     radiance: (H, W) float32 on the terrain grid. height_range: the marching range
     (default: the terrain's min and max, 1 m beyond).
     """
-    settings = settings or RenderSettings()
-    z = grid.heights
-    if radiance.shape != z.shape:
-        raise GeometryError(f"radiance grid {radiance.shape} differs from the height grid {z.shape}")
-    if height_range is None:
-        height_range = (float(np.nanmin(z)) - 1.0, float(np.nanmax(z)) + 1.0)
-    hlo, hhi = height_range
-    lattice = RayLattice(rpc, width, height, grid, hlo, hhi, settings.ray_lattice)
-    levels = [ClearanceMap(z, b) for b in settings.blocks]
-    hmid, hhalf = lattice.hmid, lattice.hhalf
+    if radiance.shape != grid.heights.shape:
+        raise GeometryError(f"radiance grid {radiance.shape} differs from the height grid {grid.heights.shape}")
+    tracer = LineOfSightTracer(rpc, width, height, grid, settings=settings, height_range=height_range)
     rad = np.asarray(radiance, dtype=np.float32)
     image = np.zeros((height, width), dtype=np.float32)
     seen = np.full((height, width), np.nan, dtype=np.float32)
-    t = settings.tile
+    t = tracer.settings.tile
     for r0 in range(0, height, t):
         for c0 in range(0, width, t):
             rr, cc_ = np.mgrid[r0:min(r0 + t, height), c0:min(c0 + t, width)]
             cols = cc_.ravel().astype(np.float64)
             rows = rr.ravel().astype(np.float64)
-            coef_c, coef_r = lattice.pixels(cols, rows)
-            s_hi, s_lo, hit = _march_tile(coef_c, coef_r, z, levels, hmid, hhalf, grid.cell, settings)
-            idx = np.flatnonzero(hit)
-            s_star = _refine(s_hi[idx], s_lo[idx], coef_c[idx], coef_r[idx], z, hmid, hhalf,
-                             settings.refine_iterations)
-            ci = _cubic(coef_c[idx], s_star)
-            ri = _cubic(coef_r[idx], s_star)
+            idx, ci, ri, h = tracer.first_hits(cols, rows)
             values = np.zeros(cols.size, dtype=np.float32)
             heights_out = np.full(cols.size, np.nan, dtype=np.float32)
             values[idx] = bilinear(rad, ci, ri)
-            heights_out[idx] = hmid + s_star * hhalf
+            heights_out[idx] = h
             image[rr, cc_] = values.reshape(rr.shape)
             seen[rr, cc_] = heights_out.reshape(rr.shape)
     missing = int(np.isnan(seen).sum())

@@ -6,6 +6,8 @@
                                 polynomials, no units: GDAL reads it as the image's RPC)
     DIR/gt/dsm.tif              float32 terrain over the AOI (UTM/UPS, ellipsoidal, NaN nodata)
     DIR/gt/heights/<id>.tif     float32 height seen by each pixel of the view (NaN nodata)
+    DIR/gt/visible_views.tif    uint8 on the DSM grid: how many views see each cell, occlusions
+                                included (satpipe.synth.visibility)
     DIR/config.toml             the resolved SceneConfig
 
 The terrain grid reaches beyond the AOI far enough that every view's lines of sight, from
@@ -36,6 +38,7 @@ from satpipe.io.whu_tlc import write_rpc_file
 from satpipe.synth.camera import PushbroomCamera, make_camera, orbit_through, pitch_time, view_angles
 from satpipe.synth.noise import rng_for
 from satpipe.synth.render import HeightGrid, RenderSettings, render_view
+from satpipe.synth.visibility import visible_view_count
 
 log = logging.getLogger(__name__)
 
@@ -346,6 +349,11 @@ def write_scene(scene: SyntheticScene, outdir: str | Path) -> Scene:
     transform = terrain.transform @ Affine.translation(c0, r0)
     write_raster(out / "gt" / "dsm.tif", dsm, crs=f"EPSG:{terrain.epsg}", transform=transform,
                  nodata=float("nan"), units="metre", tags={"HEIGHT_REFERENCE": "WGS84 ellipsoid"})
+    visible = visible_view_count(HeightGrid.from_terrain(terrain), scene.aoi_window,
+                                 [(v.true_rpc, cfg.size, cfg.size) for v in scene.views],
+                                 settings=RenderSettings(tile=cfg.tile), height_range=scene.height_range)
+    write_raster(out / "gt" / "visible_views.tif", visible, crs=f"EPSG:{terrain.epsg}", transform=transform,
+                 tags={"MEANING": "views that see the cell's true surface point (occlusions included)"})
     views, heights, rpc_files = [], {}, {}
     for v in scene.views:
         img_path = out / "images" / f"{v.id}.tif"
@@ -379,7 +387,8 @@ def write_scene(scene: SyntheticScene, outdir: str | Path) -> Scene:
         "camera": cfg.camera,
     }
     result = Scene(views=views, aoi=aoi_polygon(terrain, scene.aoi_window), height_range=scene.height_range,
-                   gsd=cfg.gsd, products={"gt_dsm": "gt/dsm.tif", "gt_heights": heights, "rpc_files": rpc_files},
+                   gsd=cfg.gsd, products={"gt_dsm": "gt/dsm.tif", "gt_visible_views": "gt/visible_views.tif",
+                             "gt_heights": heights, "rpc_files": rpc_files},
                    info=info, root=out)
     save_scene(result, out)
     return result

@@ -1,0 +1,72 @@
+"""Which views truly see each ground-truth DSM cell, occlusions included.
+
+A view sees a cell when the point projects inside the image and the line of sight through
+it (the cell centre at the terrain's height there, projected by the view's true RPC) meets
+no terrain above it first, farther than `tolerance_cells` from the point. A ray that only
+grazes the point, as at a crest, and stops lower down has seen it.
+A cell behind a wall, a ridge or a gorge's rim, or on a slope facing away steeper than the
+view, is hidden: the ray through it stops on something else first.
+
+The count of such views is the ground truth of "where stereo can reach": a cell fewer than
+two views see has no second look, whatever the method, so completeness on synthetic scenes
+is measured over the cells two or more views see (`gt/visible_views.tif`, satpipe evaluate
+--mask ... --mask-min 2). Unlike fuse-dsm's dsm_views.tif, which counts the views whose
+footprint covers a cell at its fused height, it knows about occlusions and depends on no
+tool's output.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from pyproj import Transformer
+
+from satpipe.geometry.rpc import RPCModel
+from satpipe.synth.render import HeightGrid, LineOfSightTracer, RenderSettings
+
+#: cells traced per batch (bounds the marching state's memory)
+_BATCH = 1 << 16
+
+
+def cells_seen(tracer: LineOfSightTracer, rpc: RPCModel, width: int, height: int, rows: np.ndarray,
+               cols: np.ndarray, tolerance_cells: float = 0.5) -> np.ndarray:
+    """(N,) bool: whether the view of `tracer` sees the grid cells (rows, cols) (N,) ints."""
+    grid = tracer.grid
+    z = grid.heights[rows, cols]
+    east = grid.x0 + cols * grid.cell
+    north = grid.y0 - rows * grid.cell
+    lon, lat = Transformer.from_crs(f"EPSG:{grid.epsg}", "EPSG:4326", always_xy=True).transform(east, north)
+    col, row = rpc.projection(np.asarray(lon), np.asarray(lat), z)
+    inside = (col >= -0.5) & (col <= width - 0.5) & (row >= -0.5) & (row <= height - 0.5)
+    seen = inside.copy()
+    where = np.flatnonzero(inside)
+    for start in range(0, where.size, _BATCH):
+        part = where[start:start + _BATCH]
+        idx, ci, ri, h = tracer.first_hits(col[part], row[part])
+        hit = part[idx]
+        away = np.sqrt(((ci - cols[hit]) * grid.cell) ** 2 + ((ri - rows[hit]) * grid.cell) ** 2
+                       + (h - z[hit]) ** 2)
+        # hidden: the ray stops on terrain above the point, beyond the tolerance; a ray that
+        # only grazes the point (a crest) and stops farther down saw it
+        seen[hit[(h > z[hit]) & (away > tolerance_cells * grid.cell)]] = False
+    return seen
+
+
+def visible_view_count(grid: HeightGrid, window: tuple[int, int, int, int],
+                       views: Sequence[tuple[RPCModel, int, int]], *, settings: RenderSettings | None = None,
+                       height_range: tuple[float, float] | None = None,
+                       tolerance_cells: float = 0.5) -> np.ndarray:
+    """(rows, cols) uint8: how many of `views` see each cell of the grid window.
+
+    window: (row0, col0, rows, cols) of the grid; views: (true RPC, width, height) of each
+    image, the RPC the view was rendered with (not one with injected pointing errors).
+    """
+    r0, c0, nr, nc = window
+    rows, cols = np.mgrid[r0:r0 + nr, c0:c0 + nc]
+    rows, cols = rows.ravel(), cols.ravel()
+    count = np.zeros(rows.size, dtype=np.uint8)
+    for rpc, width, height in views:
+        tracer = LineOfSightTracer(rpc, width, height, grid, settings=settings, height_range=height_range)
+        count += cells_seen(tracer, rpc, width, height, rows, cols, tolerance_cells)
+    return count.reshape(nr, nc)
