@@ -164,3 +164,18 @@ def test_a_scene_whose_sidecar_has_units_is_refused_for_the_peers(tmp_path):
     sidecar.write_text("\n".join(with_units) + "\n")
     with pytest.raises(RuntimeError, match="not a number"):
         peers_run._check_rpc_readable_by_peers(image)
+
+
+def test_agreement_within_a_mask_counts_only_its_cells(tmp_path):
+    b = np.full((40, 40), 100.0)
+    a = b + 0.5
+    a[:, :10] += 4.0  # wrong by 4.5 m in the first ten columns
+    a[:10, 10:] = np.nan  # a hole outside them
+    within = np.zeros((40, 40), dtype=bool)
+    within[:, 10:] = True  # the cells two views see
+    whole = agreement(_dsm(tmp_path / "a.tif", a), _dsm(tmp_path / "b.tif", b))["raw"]
+    seen = agreement(_dsm(tmp_path / "a.tif", a), _dsm(tmp_path / "b.tif", b), within)["raw"]
+    assert whole["mae"] == pytest.approx((400 * 4.5 + 900 * 0.5) / 1300)
+    assert seen["mae"] == pytest.approx(0.5)
+    assert whole["completeness"] == pytest.approx(100 * 1300 / 1600)
+    assert seen["completeness"] == pytest.approx(100 * 900 / 1200)

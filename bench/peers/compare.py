@@ -65,17 +65,21 @@ def roi_completeness(dsm_path: Path, footprint_lonlat: list[tuple[float, float]]
     return float(100.0 * covered / polygon_area(x, y))
 
 
-def agreement(a_path: Path, b_path: Path) -> dict[str, Any]:
-    """Figures of DSM A against DSM B on B's grid, raw and after removing the median offset."""
+def agreement(a_path: Path, b_path: Path, within: np.ndarray | None = None) -> dict[str, Any]:
+    """Figures of DSM A against DSM B on B's grid, raw and after removing the median offset.
+
+    within: (H, W) bool on B's grid; only those cells count (completeness included).
+    """
     a, b = read_dsm(a_path, role="estimate"), read_dsm(b_path, role="reference")
     b_grid = Grid(b.crs, b.transform, b.shape)
     a_on_b = resample_heights(a.heights, Grid(a.crs, a.transform, a.shape), b_grid)  # (H, W)
-    raw = compute_metrics(a_on_b, b.heights, thresholds=(THRESHOLD_M,))
-    common = np.isfinite(a_on_b) & np.isfinite(b.heights)
+    b_heights = b.heights if within is None else np.where(within, b.heights, np.nan)
+    raw = compute_metrics(a_on_b, b_heights, thresholds=(THRESHOLD_M,))
+    common = np.isfinite(a_on_b) & np.isfinite(b_heights)
     if not common.any():
         return {"n_cells": 0, "raw": raw}
-    offset = float(np.median(a_on_b[common] - b.heights[common]))
-    centred = compute_metrics(a_on_b - offset, b.heights, thresholds=(THRESHOLD_M,))
+    offset = float(np.median(a_on_b[common] - b_heights[common]))
+    centred = compute_metrics(a_on_b - offset, b_heights, thresholds=(THRESHOLD_M,))
     return {"n_cells": int(common.sum()), "median_offset": offset, "raw": raw, "centred": centred}
 
 

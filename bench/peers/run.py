@@ -88,6 +88,7 @@ class Dataset:
     references: dict[str, Path] = field(default_factory=dict)  # DSMs not made here (shipped, truth)
     truth: Path | None = None
     scene: Path | None = None  # a satpipe scene folder holding the images, when there is one
+    visible_views: Path | None = None  # on the truth's grid: how many views truly see each cell
 
     @property
     def pairing(self) -> list[tuple[str, str]]:
@@ -172,7 +173,9 @@ def synth_dataset(out: Path, name: str) -> Dataset:
         _check_rpc_readable_by_peers(image)
     return Dataset(name=name, images=images, roi=None, footprint=ring,
                    height_range=tuple(scene.height_range), epsg=epsg, resolution=resolution,
-                   s2p_settings=settings, references={"truth": truth}, truth=truth, scene=folder)
+                   s2p_settings=settings, references={"truth": truth}, truth=truth, scene=folder,
+                   visible_views=(scene.product_path("gt_visible_views") if "gt_visible_views" in scene.products
+                                  else None))
 
 
 # ----------------------------------------------------------------------------- tools
@@ -286,8 +289,16 @@ def compare_dataset(ds: Dataset, runs: dict[str, dict], out: Path) -> dict[str, 
         for a, row in zip(later, rows):
             pairs.append({"a": a, "b": b, **agreement(dsms[a], dsms[b]), "registered": row,
                           "evaluate_report": str(eval_dir / "report.md")})
+    seen_by_two = {}  # true errors where two views or more truly see the ground
+    if ds.truth is not None and ds.visible_views is not None:
+        import rasterio
+
+        with rasterio.open(ds.visible_views) as src:
+            within = src.read(1) >= 2
+        seen_by_two = {name: agreement(path, ds.truth, within)["raw"] for name, path in dsms.items()
+                       if path != ds.truth}
     return {"dsms": {k: str(v) for k, v in dsms.items()}, "completeness": completeness,
-            "completeness_unfilled": unfilled, "pairs": pairs}
+            "completeness_unfilled": unfilled, "pairs": pairs, "seen_by_two": seen_by_two}
 
 
 # ----------------------------------------------------------------------------- report
@@ -341,16 +352,19 @@ def dataset_tables(ds: Dataset, runs: dict[str, dict], comp: dict[str, Any]) -> 
                      f"{_f(c.get(le), 1)} | {_f(reg.get('median'), 3)} | {_f(reg.get(le), 1)} | {shift} |")
     if ds.truth is not None:
         lines += ["", "True errors against the synthetic scene's DSM (Δ = DSM − truth, no offset removed; "
-                  "completeness: share of the truth's cells with a valid height).", "",
+                  "completeness: share of the truth's cells with a valid height; the last two columns over "
+                  "the cells two views or more truly see, the scene's gt/visible_views.tif).", "",
                   "| DSM | MAE (m) | RMSE (m) | median \\|Δ\\| (m) | NMAD (m) | bias (m) | "
-                  f"≤{THRESHOLD_M:g} m (%) | completeness (%) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+                  f"≤{THRESHOLD_M:g} m (%) | completeness (%) | MAE where two views see (m) | "
+                  "completeness there (%) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for p in comp["pairs"]:
             if p["b"] != "truth":
                 continue
-            raw = p["raw"]
+            raw, seen = p["raw"], comp.get("seen_by_two", {}).get(p["a"], {})
             lines.append(f"| {p['a']} | {_f(raw['mae'], 3)} | {_f(raw['rmse'], 3)} | {_f(raw['median'], 3)} | "
                          f"{_f(raw['nmad'], 3)} | {_f(raw['bias'], 3)} | {_f(raw[le], 1)} | "
-                         f"{_f(raw['completeness'], 1)} |")
+                         f"{_f(raw['completeness'], 1)} | {_f(seen.get('mae'), 3)} | "
+                         f"{_f(seen.get('completeness'), 1)} |")
     return "\n".join(lines) + "\n"
 
 
