@@ -269,7 +269,7 @@ class LineOfSightTracer:
     def __init__(self, rpc: RPCModel, width: int, height: int, grid: HeightGrid, *,
                  settings: RenderSettings | None = None, height_range: tuple[float, float] | None = None):
         self.settings = settings or RenderSettings()
-        self.grid = grid
+        self.rpc, self.width, self.height, self.grid = rpc, width, height, grid
         z = grid.heights
         if height_range is None:
             height_range = (float(np.nanmin(z)) - 1.0, float(np.nanmax(z)) + 1.0)

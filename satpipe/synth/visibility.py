@@ -25,31 +25,28 @@ from pyproj import Transformer
 from satpipe.geometry.rpc import RPCModel
 from satpipe.synth.render import HeightGrid, LineOfSightTracer, RenderSettings
 
-#: cells traced per batch (bounds the marching state's memory)
+#: cells traced at once (bounds the memory of the marching state and of the coordinates)
 _BATCH = 1 << 16
 
 
-def cells_seen(tracer: LineOfSightTracer, rpc: RPCModel, width: int, height: int, rows: np.ndarray,
-               cols: np.ndarray, tolerance_cells: float = 0.5) -> np.ndarray:
+def cells_seen(tracer: LineOfSightTracer, rows: np.ndarray, cols: np.ndarray,
+               tolerance_cells: float = 0.5) -> np.ndarray:
     """(N,) bool: whether the view of `tracer` sees the grid cells (rows, cols) (N,) ints."""
     grid = tracer.grid
     z = grid.heights[rows, cols]
     east = grid.x0 + cols * grid.cell
     north = grid.y0 - rows * grid.cell
     lon, lat = Transformer.from_crs(f"EPSG:{grid.epsg}", "EPSG:4326", always_xy=True).transform(east, north)
-    col, row = rpc.projection(np.asarray(lon), np.asarray(lat), z)
-    inside = (col >= -0.5) & (col <= width - 0.5) & (row >= -0.5) & (row <= height - 0.5)
+    col, row = tracer.rpc.projection(np.asarray(lon), np.asarray(lat), z)
+    inside = (col >= -0.5) & (col <= tracer.width - 0.5) & (row >= -0.5) & (row <= tracer.height - 0.5)
     seen = inside.copy()
     where = np.flatnonzero(inside)
-    for start in range(0, where.size, _BATCH):
-        part = where[start:start + _BATCH]
-        idx, ci, ri, h = tracer.first_hits(col[part], row[part])
-        hit = part[idx]
-        away = np.sqrt(((ci - cols[hit]) * grid.cell) ** 2 + ((ri - rows[hit]) * grid.cell) ** 2
-                       + (h - z[hit]) ** 2)
-        # hidden: the ray stops on terrain above the point, beyond the tolerance; a ray that
-        # only grazes the point (a crest) and stops farther down saw it
-        seen[hit[(h > z[hit]) & (away > tolerance_cells * grid.cell)]] = False
+    idx, ci, ri, h = tracer.first_hits(col[where], row[where])
+    hit = where[idx]
+    away = np.sqrt(((ci - cols[hit]) * grid.cell) ** 2 + ((ri - rows[hit]) * grid.cell) ** 2 + (h - z[hit]) ** 2)
+    # hidden: the ray stops on terrain above the point, beyond the tolerance; a ray that only
+    # grazes the point (a crest) and stops farther down saw it
+    seen[hit[(h > z[hit]) & (away > tolerance_cells * grid.cell)]] = False
     return seen
 
 
@@ -61,12 +58,15 @@ def visible_view_count(grid: HeightGrid, window: tuple[int, int, int, int],
 
     window: (row0, col0, rows, cols) of the grid; views: (true RPC, width, height) of each
     image, the RPC the view was rendered with (not one with injected pointing errors).
+    The window is traced in blocks of rows, so memory does not grow with its size.
     """
     r0, c0, nr, nc = window
-    rows, cols = np.mgrid[r0:r0 + nr, c0:c0 + nc]
-    rows, cols = rows.ravel(), cols.ravel()
-    count = np.zeros(rows.size, dtype=np.uint8)
+    count = np.zeros((nr, nc), dtype=np.uint8)
+    block = max(1, _BATCH // nc)  # rows per block
     for rpc, width, height in views:
         tracer = LineOfSightTracer(rpc, width, height, grid, settings=settings, height_range=height_range)
-        count += cells_seen(tracer, rpc, width, height, rows, cols, tolerance_cells)
-    return count.reshape(nr, nc)
+        for b0 in range(0, nr, block):
+            rows, cols = np.mgrid[r0 + b0:r0 + min(b0 + block, nr), c0:c0 + nc]
+            seen = cells_seen(tracer, rows.ravel(), cols.ravel(), tolerance_cells)
+            count[b0:b0 + rows.shape[0]] += seen.reshape(rows.shape).astype(np.uint8)
+    return count
