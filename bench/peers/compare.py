@@ -73,6 +73,8 @@ def agreement(a_path: Path, b_path: Path, within: np.ndarray | None = None) -> d
     a, b = read_dsm(a_path, role="estimate"), read_dsm(b_path, role="reference")
     b_grid = Grid(b.crs, b.transform, b.shape)
     a_on_b = resample_heights(a.heights, Grid(a.crs, a.transform, a.shape), b_grid)  # (H, W)
+    if within is not None and within.shape != b.heights.shape:
+        raise ValueError(f"the mask is {within.shape}, the grid of {b_path} {b.heights.shape}")
     b_heights = b.heights if within is None else np.where(within, b.heights, np.nan)
     raw = compute_metrics(a_on_b, b_heights, thresholds=(THRESHOLD_M,))
     common = np.isfinite(a_on_b) & np.isfinite(b_heights)

@@ -50,6 +50,10 @@ class HeightGrid:
         return cls(np.asarray(terrain.heights, dtype=np.float64), float(terrain.cell), int(terrain.epsg),
                    float(terrain.x0), float(terrain.y0))
 
+    def xy(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(easting, northing) of the centres of cells (rows, cols)."""
+        return self.x0 + np.asarray(cols) * self.cell, self.y0 - np.asarray(rows) * self.cell
+
 
 @dataclass(frozen=True)
 class RenderSettings:

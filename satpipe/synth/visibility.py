@@ -3,7 +3,9 @@
 A view sees a cell when the point projects inside the image and the line of sight through
 it (the cell centre at the terrain's height there, projected by the view's true RPC) meets
 no terrain above it first, farther than `tolerance_cells` from the point. A ray that only
-grazes the point, as at a crest, and stops lower down has seen it.
+grazes the point, as at a crest, and stops lower down has seen it; a ray that meets no
+terrain at all came in through the grid's side, with nothing known above the point, and
+counts as not seeing it.
 A cell behind a wall, a ridge or a gorge's rim, or on a slope facing away steeper than the
 view, is hidden: the ray through it stops on something else first.
 
@@ -22,6 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 from pyproj import Transformer
 
+from satpipe.errors import GeometryError
 from satpipe.geometry.rpc import RPCModel
 from satpipe.synth.render import HeightGrid, LineOfSightTracer, RenderSettings
 
@@ -34,19 +37,18 @@ def cells_seen(tracer: LineOfSightTracer, rows: np.ndarray, cols: np.ndarray,
     """(N,) bool: whether the view of `tracer` sees the grid cells (rows, cols) (N,) ints."""
     grid = tracer.grid
     z = grid.heights[rows, cols]
-    east = grid.x0 + cols * grid.cell
-    north = grid.y0 - rows * grid.cell
+    east, north = grid.xy(rows, cols)
     lon, lat = Transformer.from_crs(f"EPSG:{grid.epsg}", "EPSG:4326", always_xy=True).transform(east, north)
     col, row = tracer.rpc.projection(np.asarray(lon), np.asarray(lat), z)
     inside = (col >= -0.5) & (col <= tracer.width - 0.5) & (row >= -0.5) & (row <= tracer.height - 0.5)
-    seen = inside.copy()
+    seen = np.zeros(z.size, dtype=bool)
     where = np.flatnonzero(inside)
     idx, ci, ri, h = tracer.first_hits(col[where], row[where])
     hit = where[idx]
     away = np.sqrt(((ci - cols[hit]) * grid.cell) ** 2 + ((ri - rows[hit]) * grid.cell) ** 2 + (h - z[hit]) ** 2)
     # hidden: the ray stops on terrain above the point, beyond the tolerance; a ray that only
     # grazes the point (a crest) and stops farther down saw it
-    seen[hit[(h > z[hit]) & (away > tolerance_cells * grid.cell)]] = False
+    seen[hit] = (h <= z[hit]) | (away <= tolerance_cells * grid.cell)
     return seen
 
 
@@ -62,6 +64,10 @@ def visible_view_count(grid: HeightGrid, window: tuple[int, int, int, int],
     """
     r0, c0, nr, nc = window
     count = np.zeros((nr, nc), dtype=np.uint8)
+    if not (r0 >= 0 and c0 >= 0 and r0 + nr <= grid.heights.shape[0] and c0 + nc <= grid.heights.shape[1]):
+        raise GeometryError(f"window {window} reaches beyond the {grid.heights.shape} height grid")
+    if count.size == 0:
+        return count
     block = max(1, _BATCH // nc)  # rows per block
     for rpc, width, height in views:
         tracer = LineOfSightTracer(rpc, width, height, grid, settings=settings, height_range=height_range)
