@@ -2,7 +2,8 @@
 
 Each case runs in its own process (peak RSS from the kernel, wait4). A scene case times
 make_scene + write_scene and, inside them, the terrain (+ view planning), the RPC fits and
-the rendering (ray marching) of all views; rays/s counts one line of sight per image pixel.
+the rendering (ray marching) of all views and the truth's visibility raster (one line of
+sight per truth cell and view); rays/s counts one line of sight per image pixel.
 The dataset case writes a small WHU-TLC set and reports patches per second. No reference
 implementation exists to compare with; the target is 1024^2 x 3 views in under a minute.
 
@@ -29,7 +30,7 @@ from pathlib import Path
 def _child_scene(args) -> dict:
     import satpipe.synth.scene as S
 
-    spent = {"terrain_s": 0.0, "rpc_fit_s": 0.0, "render_s": 0.0}
+    spent = {"terrain_s": 0.0, "rpc_fit_s": 0.0, "render_s": 0.0, "visibility_s": 0.0}
 
     def timed(fn, key):
         def wrapper(*a, **k):
@@ -43,13 +44,14 @@ def _child_scene(args) -> dict:
     S.build_terrain_and_views = timed(S.build_terrain_and_views, "terrain_s")
     S.fit_rpc_to_camera = timed(S.fit_rpc_to_camera, "rpc_fit_s")
     S.render_view = timed(S.render_view, "render_s")
+    S.visible_view_count = timed(S.visible_view_count, "visibility_s")
     cfg = S.SceneConfig(preset=args.preset, size=args.size, views=3, seed=1)
     t0, c0 = time.perf_counter(), time.process_time()
     scene = S.make_scene(cfg)
     t1 = time.perf_counter()
     S.write_scene(scene, args.out)
     t2, c2 = time.perf_counter(), time.process_time()
-    return {"total_s": t2 - t0, "cpu_s": c2 - c0, "write_s": t2 - t1, **spent,
+    return {"total_s": t2 - t0, "cpu_s": c2 - c0, "write_s": t2 - t1 - spent["visibility_s"], **spent,
             "terrain_shape": list(scene.terrain.heights.shape),
             "height_range": [round(v) for v in scene.height_range]}
 
@@ -118,8 +120,8 @@ def main() -> None:
     sizes = [int(s) for s in args.sizes.split(",") if s]
     if sizes:
         print("| scene | terrain grid | heights (m) | total (s) | CPU (s) | terrain (s) | RPC fits (s) "
-              "| render (s) | rays/s (render) | write (s) | peak RSS (MiB) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
+              "| render (s) | rays/s (render) | visibility (s) | write (s) | peak RSS (MiB) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for size in sizes:
         presets = args.presets.split(",") if size <= 2048 else args.big_presets.split(",")
         for preset in presets:
@@ -128,7 +130,8 @@ def main() -> None:
             rays = 3 * size * size / max(r["render_s"], 1e-9)
             print(f"| {preset} {size}² × 3 views | {r['terrain_shape'][0]}² | {r['height_range'][0]}-"
                   f"{r['height_range'][1]} | {r['total_s']:.1f} | {r['cpu_s']:.1f} | {r['terrain_s']:.1f} | "
-                  f"{r['rpc_fit_s']:.1f} | {r['render_s']:.1f} | {rays / 1e6:.2f} M | {r['write_s']:.1f} | {rss:.0f} |",
+                  f"{r['rpc_fit_s']:.1f} | {r['render_s']:.1f} | {rays / 1e6:.2f} M | {r['visibility_s']:.1f} | "
+                  f"{r['write_s']:.1f} | {rss:.0f} |",
                   flush=True)
     if args.dataset > 0:
         out = work / "dataset"
