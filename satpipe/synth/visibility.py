@@ -32,14 +32,15 @@ from satpipe.synth.render import HeightGrid, LineOfSightTracer, RenderSettings
 _BATCH = 1 << 16
 
 
-def cells_seen(tracer: LineOfSightTracer, rows: np.ndarray, cols: np.ndarray,
-               tolerance_cells: float = 0.5) -> np.ndarray:
-    """(N,) bool: whether the view of `tracer` sees the grid cells (rows, cols) (N,) ints."""
+def cells_seen(tracer: LineOfSightTracer, rows: np.ndarray, cols: np.ndarray, lon: np.ndarray,
+               lat: np.ndarray, tolerance_cells: float = 0.5) -> np.ndarray:
+    """(N,) bool: whether the view of `tracer` sees the grid cells (rows, cols) (N,) ints.
+
+    lon, lat: (N,) the cells' centres (the same for every view, so computed once by the caller).
+    """
     grid = tracer.grid
     z = grid.heights[rows, cols]
-    east, north = grid.xy(rows, cols)
-    lon, lat = Transformer.from_crs(f"EPSG:{grid.epsg}", "EPSG:4326", always_xy=True).transform(east, north)
-    col, row = tracer.rpc.projection(np.asarray(lon), np.asarray(lat), z)
+    col, row = tracer.rpc.projection(lon, lat, z)
     inside = (col >= -0.5) & (col <= tracer.width - 0.5) & (row >= -0.5) & (row <= tracer.height - 0.5)
     seen = np.zeros(z.size, dtype=bool)
     where = np.flatnonzero(inside)
@@ -68,11 +69,15 @@ def visible_view_count(grid: HeightGrid, window: tuple[int, int, int, int],
         raise GeometryError(f"window {window} reaches beyond the {grid.heights.shape} height grid")
     if count.size == 0:
         return count
+    tracers = [LineOfSightTracer(rpc, width, height, grid, settings=settings, height_range=height_range)
+               for rpc, width, height in views]
+    to_lonlat = Transformer.from_crs(f"EPSG:{grid.epsg}", "EPSG:4326", always_xy=True)
     block = max(1, _BATCH // nc)  # rows per block
-    for rpc, width, height in views:
-        tracer = LineOfSightTracer(rpc, width, height, grid, settings=settings, height_range=height_range)
-        for b0 in range(0, nr, block):
-            rows, cols = np.mgrid[r0 + b0:r0 + min(b0 + block, nr), c0:c0 + nc]
-            seen = cells_seen(tracer, rows.ravel(), cols.ravel(), tolerance_cells)
-            count[b0:b0 + rows.shape[0]] += seen.reshape(rows.shape).astype(np.uint8)
+    for b0 in range(0, nr, block):
+        rows, cols = np.mgrid[r0 + b0:r0 + min(b0 + block, nr), c0:c0 + nc]
+        rows, cols = rows.ravel(), cols.ravel()
+        lon, lat = (np.asarray(a) for a in to_lonlat.transform(*grid.xy(rows, cols)))
+        for tracer in tracers:
+            seen = cells_seen(tracer, rows, cols, lon, lat, tolerance_cells)
+            count[b0:b0 + len(rows) // nc] += seen.reshape(-1, nc).astype(np.uint8)
     return count
