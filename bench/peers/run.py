@@ -19,6 +19,10 @@ Datasets:
 - synth-hills, synth-mountains, synth-plateau (cliffs), synth-valley (a gorge), synth-plains,
   synth-urban (a village): one smaller scene of each terrain preset, made the same way with
   seeds (8100 + preset index) that no training run of the shipped weights used.
+- synth-urban-fine, synth-urban-agile: the urban preset at 0.5 m GSD (seed 8400, unused by
+  training), as a tri-linear triplet and as three agile views of different dates (sun and
+  azimuth differ, convergence 24-44 degrees): buildings tens of pixels wide, as in
+  Pléiades or WorldView imagery of a town.
 """
 
 from __future__ import annotations
@@ -66,11 +70,15 @@ SHIPPED = "S2P shipped DSM"
 #: only place CARS's initial elevation and the ROI footprint, never a result
 PLEIADES_HEIGHTS = {"pair": (2270.0, 2376.0), "triplet": (80.0, 280.0)}
 
-#: the synthetic scenes: ZY-3-like tri-linear views (±22° fore/aft) with a true DSM; "synth"
-#: is the first one compared, the synth-<preset> scenes one per terrain preset
+#: the synthetic scenes, with a true DSM: ZY-3-like tri-linear views (±22° fore/aft) unless
+#: "camera" says agile; "synth" is the first one compared, the synth-<preset> scenes one per
+#: terrain preset, the synth-urban-* ones a town at 0.5 m
 SYNTH_SETS = {"synth": {"preset": "hills", "seed": 7, "size": 768, "views": 3, "gsd": 2.1},
               **{f"synth-{p}": {"preset": p, "seed": 8100 + i, "size": 512, "views": 3, "gsd": 2.3}
-                 for i, p in enumerate(PRESETS)}}
+                 for i, p in enumerate(PRESETS)},
+              "synth-urban-fine": {"preset": "urban", "seed": 8400, "size": 512, "views": 3, "gsd": 0.5},
+              "synth-urban-agile": {"preset": "urban", "seed": 8400, "size": 512, "views": 3, "gsd": 0.5,
+                                    "camera": "agile"}}
 
 
 @dataclass
@@ -128,7 +136,7 @@ def _make_synth_scene(folder: Path, spec: dict[str, Any]) -> None:
     """The scene of one SYNTH_SETS entry through `satpipe synth`."""
     cmd = [str(SATPIPE_EXE), "synth", "--preset", spec["preset"], "--seed", str(spec["seed"]),
            "--size", str(spec["size"]), "--views", str(spec["views"]), "--gsd", str(spec["gsd"]),
-           "--camera", "trilinear", "--out", str(folder)]
+           "--camera", spec.get("camera", "trilinear"), "--out", str(folder)]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"satpipe synth failed: {done.stderr.strip()}")
