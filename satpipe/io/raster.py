@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import rasterio
+from rasterio.enums import ColorInterp
 from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 from rasterio.windows import Window
 
@@ -70,6 +71,33 @@ def read_band(path: str | os.PathLike, window: tuple[int, int, int, int] | None 
         except (RasterioIOError, ValueError) as exc:
             raise InputError(f"pixels could not be read ({_short(exc)}): file truncated or corrupt?", path) from None
     return arr if dtype is None else arr.astype(dtype, copy=False)
+
+
+def read_intensity(ds, window: Window | None = None, *, saturated: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(h, w) float32 intensity of an open image (a window of it) and its (h, w) valid mask.
+
+    One band: that band. Several (RGB, multispectral): the mean of the bands, so that no
+    colour is favoured and the noise averages down; an alpha band is not a colour, and a
+    pixel it gives 0 is invalid. A pixel is valid where every band is finite and not that
+    band's nodata, and with `saturated`, below the maximum of an integer type in every band.
+    Raises rasterio's errors as they come: callers name the file.
+    """
+    interp = list(ds.colorinterp)
+    bands = [i + 1 for i, ci in enumerate(interp) if ci != ColorInterp.alpha] or [1]
+    arr = ds.read(bands, window=window)  # (n, h, w)
+    valid = np.ones(arr.shape[1:], dtype=bool)
+    for k, b in enumerate(bands):
+        nodata = ds.nodatavals[b - 1]
+        if nodata is not None and np.isfinite(nodata):
+            valid &= arr[k] != nodata
+    if saturated and np.issubdtype(arr.dtype, np.integer):
+        valid &= (arr != np.iinfo(arr.dtype).max).all(axis=0)
+    values = arr[0].astype(np.float32) if len(bands) == 1 else arr.mean(axis=0, dtype=np.float64).astype(np.float32)
+    valid &= np.isfinite(values)
+    alpha = [i + 1 for i, ci in enumerate(interp) if ci == ColorInterp.alpha and i + 1 not in bands]
+    if alpha:
+        valid &= ds.read(alpha[0], window=window) != 0
+    return values, valid
 
 
 def read_nodata_masked(path: str | os.PathLike, window=None) -> np.ndarray:

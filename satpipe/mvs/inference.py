@@ -30,7 +30,7 @@ from rasterio.windows import Window
 from satpipe.errors import GeometryError, InputError, ResourceError
 from satpipe.geometry.rpc import RPCModel
 from satpipe.geometry.rpc_torch import TorchRPC
-from satpipe.io.raster import open_raster
+from satpipe.io.raster import open_raster, read_intensity
 from satpipe.mvs.allocator import release_freed_memory
 from satpipe.mvs.model import SIZE_MULTIPLE, TSSatMVSNet
 from satpipe.mvs.radiometry import normalize_radiometry
@@ -96,19 +96,17 @@ def plan_tiles(width: int, height: int, tile: int, overlap: int) -> list[Tile]:
 
 
 def read_window(ds, x0: int, y0: int, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
-    """Boundless float32 window of band 1 and its inside-the-image mask (nodata pixels excluded)."""
+    """Boundless float32 window of the image's intensity (`read_intensity`: band 1, or the mean
+    of its bands) and its inside-the-image mask (nodata pixels excluded)."""
     ix0, iy0 = max(x0, 0), max(y0, 0)
     ix1, iy1 = min(x0 + w, ds.width), min(y0 + h, ds.height)
     out = np.zeros((h, w), np.float32)
     valid = np.zeros((h, w), bool)
     if ix1 > ix0 and iy1 > iy0:
         try:
-            part = ds.read(1, window=Window(ix0, iy0, ix1 - ix0, iy1 - iy0)).astype(np.float32)
+            part, ok = read_intensity(ds, Window(ix0, iy0, ix1 - ix0, iy1 - iy0))
         except RasterioIOError:
             raise InputError("pixels could not be read: file truncated or corrupt?", ds.name) from None
-        ok = np.isfinite(part)
-        if ds.nodata is not None and np.isfinite(ds.nodata):
-            ok &= part != ds.nodata
         out[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] = np.where(ok, part, 0.0)
         valid[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] = ok
     return out, valid
@@ -121,16 +119,11 @@ def check_matchable(image: Path, strip_rows: int = 256) -> None:
     """
     count, vmin, vmax = 0, math.inf, -math.inf
     with open_raster(image) as ds:
-        nodata = ds.nodata
         for r0 in range(0, ds.height, strip_rows):
             try:
-                strip = ds.read(1, window=Window(0, r0, ds.width, min(strip_rows, ds.height - r0)))
+                strip, ok = read_intensity(ds, Window(0, r0, ds.width, min(strip_rows, ds.height - r0)))
             except RasterioIOError:
                 raise InputError("pixels could not be read: file truncated or corrupt?", image) from None
-            strip = strip.astype(np.float64, copy=False)
-            ok = np.isfinite(strip)
-            if nodata is not None and np.isfinite(nodata):
-                ok &= strip != nodata
             values = strip[ok]
             if values.size:
                 count += values.size
@@ -197,7 +190,7 @@ def write_decimated(view: "ViewInput", factor: int, path: Path, strip_rows: int 
         for r0 in range(0, h, strip_rows):
             rows = min(strip_rows, h - r0)
             try:
-                strip = ds.read(1, window=Window(0, r0 * factor, w * factor, rows * factor)).astype(np.float32)
+                strip, _ = read_intensity(ds, Window(0, r0 * factor, w * factor, rows * factor))
             except RasterioIOError:
                 raise InputError("pixels could not be read: file truncated or corrupt?", view.image) from None
             arr[r0:r0 + rows] = strip.reshape(rows, factor, w, factor).mean(axis=(1, 3))

@@ -34,7 +34,7 @@ from satpipe.errors import ConfigError, GeometryError, InputError, OutputExistsE
 from satpipe.geometry.angles import incidence_angles
 from satpipe.geometry.footprint import ring_bounds
 from satpipe.io.atomic import prepare_output_dir, write_json
-from satpipe.io.raster import open_raster
+from satpipe.io.raster import open_raster, read_intensity
 from satpipe.io.scene import SCENE_FILE, Scene, View, load_scene, save_scene
 
 log = logging.getLogger(__name__)
@@ -80,24 +80,17 @@ class AdjustConfig:
 
 # ---------------------------------------------------------------------------- inputs
 def _read_view(view: View) -> tuple[np.ndarray, np.ndarray]:
-    """Band 1 as float32 and its usable-pixel mask (nodata and saturated pixels excluded)."""
+    """The image's intensity (band 1, or the mean of its bands) as float32 and its usable-pixel
+    mask (nodata and saturated pixels excluded)."""
     with open_raster(view.image) as ds:
         try:
-            arr = ds.read(1)
+            values, valid = read_intensity(ds, saturated=True)
         except (RasterioIOError, ValueError) as exc:
             raise InputError(f"pixels could not be read ({str(exc)[:160]}): file truncated or corrupt?",
                              view.image) from None
-        nodata = ds.nodata
-    if arr.shape != (view.height, view.width):
-        raise InputError(f"image is {arr.shape[1]}x{arr.shape[0]} but scene.json says "
+    if values.shape != (view.height, view.width):
+        raise InputError(f"image is {values.shape[1]}x{values.shape[0]} but scene.json says "
                          f"{view.width}x{view.height}", view.image)
-    valid = np.ones(arr.shape, dtype=bool)
-    if nodata is not None and np.isfinite(nodata):
-        valid &= arr != nodata
-    if np.issubdtype(arr.dtype, np.integer):
-        valid &= arr != np.iinfo(arr.dtype).max
-    values = arr.astype(np.float32)
-    valid &= np.isfinite(values)
     return values, valid
 
 
