@@ -92,7 +92,7 @@ def read_intensity(ds, window: Window | None = None, *, saturated: bool = False)
             valid &= arr[k] != nodata
     if saturated and np.issubdtype(arr.dtype, np.integer):
         valid &= (arr != np.iinfo(arr.dtype).max).all(axis=0)
-    values = arr[0].astype(np.float32) if len(bands) == 1 else arr.mean(axis=0, dtype=np.float64).astype(np.float32)
+    values = arr[0].astype(np.float32) if len(bands) == 1 else arr.mean(axis=0, dtype=np.float32)
     valid &= np.isfinite(values)
     alpha = [i + 1 for i, ci in enumerate(interp) if ci == ColorInterp.alpha and i + 1 not in bands]
     if alpha:
