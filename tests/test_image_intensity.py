@@ -119,3 +119,18 @@ def test_bands_whose_mean_is_constant_are_refused(tmp_path):
     path = _write(tmp_path / "flat_mean.tif", np.stack([ramp + 100, 900 - ramp]))
     with pytest.raises(InputError, match="constant image"):
         check_matchable(path)
+
+
+def test_a_corrupt_image_is_named_when_a_scene_is_loaded_for_training(grey_and_rgb, tmp_path):
+    from satpipe.mvs.data import load_scene_group
+    from tests.hostile.conftest import corrupt_block
+
+    grey, _ = grey_and_rgb
+    broken = tmp_path / "broken"
+    shutil.copytree(grey, broken)
+    image = broken / "images" / "v1.tif"
+    corrupt_block(image, tmp_path / "v1.tif")
+    shutil.move(tmp_path / "v1.tif", image)
+    with pytest.raises(InputError, match="could not be read") as err:
+        load_scene_group(broken)
+    assert "v1.tif" in str(err.value)

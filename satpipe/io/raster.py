@@ -82,8 +82,8 @@ def read_intensity(ds, window: Window | None = None, *, saturated: bool = False)
     band's nodata, and with `saturated`, below the maximum of an integer type in every band.
     Raises rasterio's errors as they come: callers name the file.
     """
-    interp = list(ds.colorinterp)
-    bands = [i + 1 for i, ci in enumerate(interp) if ci != ColorInterp.alpha] or [1]
+    alpha = [i + 1 for i, ci in enumerate(ds.colorinterp) if ci == ColorInterp.alpha]
+    bands = [b for b in range(1, ds.count + 1) if b not in alpha] or [1]
     arr = ds.read(bands, window=window)  # (n, h, w)
     valid = np.ones(arr.shape[1:], dtype=bool)
     for k, b in enumerate(bands):
@@ -94,10 +94,18 @@ def read_intensity(ds, window: Window | None = None, *, saturated: bool = False)
         valid &= (arr != np.iinfo(arr.dtype).max).all(axis=0)
     values = arr[0].astype(np.float32) if len(bands) == 1 else arr.mean(axis=0, dtype=np.float32)
     valid &= np.isfinite(values)
-    alpha = [i + 1 for i, ci in enumerate(interp) if ci == ColorInterp.alpha and i + 1 not in bands]
-    if alpha:
+    if alpha and alpha[0] not in bands:
         valid &= ds.read(alpha[0], window=window) != 0
     return values, valid
+
+
+def read_image_intensity(path: str | os.PathLike, *, saturated: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """`read_intensity` of a whole image file, a read failure turned into one InputError naming it."""
+    with open_raster(path) as ds:
+        try:
+            return read_intensity(ds, saturated=saturated)
+        except (RasterioIOError, ValueError) as exc:
+            raise InputError(f"pixels could not be read ({_short(exc)}): file truncated or corrupt?", path) from None
 
 
 def read_nodata_masked(path: str | os.PathLike, window=None) -> np.ndarray:

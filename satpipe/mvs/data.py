@@ -109,7 +109,7 @@ def load_whu_tlc(root: str | Path, split: str) -> list[ViewGroup]:
 
 def load_scene_group(folder: str | Path) -> ViewGroup:
     """A synthetic (or any) scene folder whose scene.json lists products['gt_heights']."""
-    from satpipe.io.raster import open_raster, read_intensity, read_nodata_masked
+    from satpipe.io.raster import read_image_intensity, read_nodata_masked
     from satpipe.io.scene import load_scene
 
     scene = load_scene(folder)
@@ -117,8 +117,7 @@ def load_scene_group(folder: str | Path) -> ViewGroup:
         raise InputError("scene lists no 'gt_heights' product: it cannot be used for training", folder)
     images, rpcs, heights = [], [], []
     for v in scene.views:
-        with open_raster(v.image) as ds:
-            images.append(read_intensity(ds)[0])
+        images.append(read_image_intensity(v.image)[0])
         rpcs.append(v.rpc_model())
         try:
             heights.append(read_nodata_masked(scene.product_path("gt_heights", v.id)))

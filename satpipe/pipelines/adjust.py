@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from rasterio.errors import RasterioIOError
 
 from satpipe import __version__
 from satpipe.adjustment.bundle import BundleConfig, BundleResult, Observations, adjust_bundle
@@ -34,7 +33,7 @@ from satpipe.errors import ConfigError, GeometryError, InputError, OutputExistsE
 from satpipe.geometry.angles import incidence_angles
 from satpipe.geometry.footprint import ring_bounds
 from satpipe.io.atomic import prepare_output_dir, write_json
-from satpipe.io.raster import open_raster, read_intensity
+from satpipe.io.raster import read_image_intensity
 from satpipe.io.scene import SCENE_FILE, Scene, View, load_scene, save_scene
 
 log = logging.getLogger(__name__)
@@ -82,12 +81,7 @@ class AdjustConfig:
 def _read_view(view: View) -> tuple[np.ndarray, np.ndarray]:
     """The image's intensity (band 1, or the mean of its bands) as float32 and its usable-pixel
     mask (nodata and saturated pixels excluded)."""
-    with open_raster(view.image) as ds:
-        try:
-            values, valid = read_intensity(ds, saturated=True)
-        except (RasterioIOError, ValueError) as exc:
-            raise InputError(f"pixels could not be read ({str(exc)[:160]}): file truncated or corrupt?",
-                             view.image) from None
+    values, valid = read_image_intensity(view.image, saturated=True)
     if values.shape != (view.height, view.width):
         raise InputError(f"image is {values.shape[1]}x{values.shape[0]} but scene.json says "
                          f"{view.width}x{view.height}", view.image)
