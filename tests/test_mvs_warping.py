@@ -5,10 +5,18 @@ import torch
 
 from satpipe.geometry.rpc_torch import TorchRPC
 from satpipe.mvs.cost_volume import seen_around, variance_cost_volume
-from satpipe.mvs.warping import build_warp_fields, exact_source_coords, stage_pixel_grid, warp_features
+from satpipe.mvs.sampling import sampler_for
+from satpipe.mvs.warping import (build_warp_fields, build_warp_lattices, exact_source_coords, stage_pixel_grid,
+                                 warp_features)
 from tests.mvs_testkit import make_rpc, render
 
 F64 = torch.float64
+
+
+def _warp(feat, field, heights, mask=None):
+    """warp_features on plain tensors: (B, C, hs, ws) features, a normalised field, an optional mask."""
+    hs, ws = feat.shape[-2:]
+    return warp_features(sampler_for(feat, mask), field.in_pixels(hs, ws), heights)
 
 
 def _pair(size=96):
@@ -43,12 +51,12 @@ def test_true_heights_reproduce_the_reference_view():
                                  torch.tensor([1200.0], dtype=F64))
     feat = torch.from_numpy(src_img)[None, None]
     truth = torch.from_numpy(ref_h)[None, :, :, None]
-    warped, valid = warp_features(feat, field, truth)
+    warped, valid = _warp(feat, field, truth)
     ok = valid[0, 0, :, :, 0].numpy() > 0
     ok[:4], ok[-4:], ok[:, :4], ok[:, -4:] = False, False, False, False
     assert ok.mean() > 0.6
     err_true = np.abs(warped[0, 0, :, :, 0].numpy() - ref_img)[ok]
-    wrong, _ = warp_features(feat, field, truth + 25.0)
+    wrong, _ = _warp(feat, field, truth + 25.0)
     err_wrong = np.abs(wrong[0, 0, :, :, 0].numpy() - ref_img)[ok]
     contrast = ref_img[ok].std()
     assert np.median(err_true) < 0.05 * contrast
@@ -65,15 +73,16 @@ def test_cost_volume_is_lowest_at_the_true_height():
                                  torch.tensor([1200.0], dtype=F64))
     offsets = torch.arange(-20.0, 21.0, 4.0, dtype=F64)  # 11 hypotheses around the truth
     heights = torch.from_numpy(ref_h)[None, None] + offsets.view(1, -1, 1, 1)
-    vol, seen = variance_cost_volume(torch.from_numpy(ref_img)[None, None],
-                                     [torch.from_numpy(src_img)[None, None]], [field], heights, chunk=4)
+    src = [torch.from_numpy(src_img)[None, None]]
+    vol, seen = variance_cost_volume(torch.from_numpy(ref_img)[None, None], src, [field.in_pixels(size, size)],
+                                     heights, chunk=4)
     assert vol.shape == (1, 1, size, size, 11) and seen.shape == vol.shape
     covered = seen.any(dim=-1)
     assert covered.float().mean() > 0.6
     assert vol.min() >= -1e-6  # a variance, also at the window borders
     with torch.no_grad():  # the in-place path gives the same volume
-        vol2, _ = variance_cost_volume(torch.from_numpy(ref_img)[None, None],
-                                       [torch.from_numpy(src_img)[None, None]], [field], heights, chunk=4)
+        vol2, _ = variance_cost_volume(torch.from_numpy(ref_img)[None, None], src, [field.in_pixels(size, size)],
+                                       heights, chunk=4)
     assert torch.allclose(vol, vol2, atol=1e-6)
     # aggregated over the image, the variance is smallest at offset 0 (index 5)
     assert vol[0, 0][covered[0, 0]].mean(0).argmin().item() == 5
@@ -90,15 +99,15 @@ def test_source_mask_and_unseen_voxels_are_neutral():
     mask = torch.ones(1, 1, size, size)
     mask[..., :, size // 2:] = 0.0  # the source's right half is beyond its image
     truth = torch.from_numpy(ref_h)[None, :, :, None]
-    _, valid_all = warp_features(torch.from_numpy(src_img)[None, None], field, truth)
+    _, valid_all = _warp(torch.from_numpy(src_img)[None, None], field, truth)
     valid_all = torch.ones(1, 1, *truth.shape[1:]) if valid_all is None else valid_all
-    warped, valid = warp_features(torch.from_numpy(src_img)[None, None], field, truth, mask)
+    warped, valid = _warp(torch.from_numpy(src_img)[None, None], field, truth, mask)
     assert valid.sum() < 0.7 * valid_all.sum() and (warped[valid.expand_as(warped) == 0] == 0).all()
     heights = torch.from_numpy(ref_h)[None, None] + torch.tensor([-8.0, 0.0, 8.0], dtype=F64).view(1, -1, 1, 1)
     with torch.no_grad():
         vol, seen = variance_cost_volume(torch.from_numpy(ref_img)[None, None],
-                                         [torch.from_numpy(src_img)[None, None]], [field], heights,
-                                         src_masks=[mask])
+                                         [torch.from_numpy(src_img)[None, None]], [field.in_pixels(size, size)],
+                                         heights, src_masks=[mask])
     covered = seen.any(dim=-1)
     assert covered.float().mean() < 0.8
     # a pixel no source sees at any hypothesis gets one neutral (non-zero) cost everywhere
@@ -143,7 +152,7 @@ def test_blocked_inplace_cost_volume_matches_the_autograd_path(monkeypatch):
         feats.append(torch.randn(1, 3, size, size) * 0.1 + torch.from_numpy(img)[None, None])
         (field,) = build_warp_fields(tr, [TorchRPC.from_models(s)], [(size, size)], size, size, 1,
                                      torch.tensor([800.0], dtype=F64), torch.tensor([1200.0], dtype=F64))
-        fields.append(field)
+        fields.append(field.in_pixels(size, size))
         mask = torch.ones(1, 1, size, size)
         mask[..., : size // 3] = 0.0 if k == 0 else 1.0  # source 0 sees only its lower two thirds
         masks.append(mask)
@@ -178,12 +187,12 @@ def test_float32_field_and_the_all_inside_shortcut():
     inner = 1000.0 + 20.0 * torch.rand(1, 8, 8, 3, dtype=F64)
     inner_field = field.to(torch.float32)
     inner_field.coef = inner_field.coef[:, :, 8:16, 8:16]
-    warped, valid = warp_features(feat, inner_field, inner)
+    warped, valid = _warp(feat, inner_field, inner)
     assert valid is None and warped.abs().sum() > 0
     # one NaN height brings the mask back, with that voxel unseen and zero
     inner = inner.clone()
     inner[0, 3, 4, 1] = float("nan")
-    warped_nan, valid = warp_features(feat, inner_field, inner)
+    warped_nan, valid = _warp(feat, inner_field, inner)
     assert valid is not None and valid[0, 0, 3, 4, 1] == 0 and valid.sum() == valid.numel() - 1
     assert warped_nan[0, :, 3, 4, 1].abs().sum() == 0
     keep = valid.expand_as(warped) > 0
@@ -205,3 +214,20 @@ def test_complex_horner_gives_the_real_polynomials_to_the_bit():
         got = f.grid(heights)
         assert got.shape == expected.shape and got.dtype == f.coef.dtype
         assert torch.equal(got, expected)
+
+
+def test_pixel_positions_of_a_lattice_and_of_its_field_agree():
+    """The change to pixel positions commutes with the lattice's interpolation (the model applies it there)."""
+    size = 64
+    ref, src = _pair(size)
+    tr, ts = TorchRPC.from_models(ref), TorchRPC.from_models(src)
+    (lattice,) = build_warp_lattices(tr, [ts], [(size, size)], size, size, torch.tensor([800.0], dtype=F64),
+                                     torch.tensor([1200.0], dtype=F64))
+    heights = torch.rand(1, size // 2, size // 2, 3, dtype=F64) * 400 + 800
+    field = lattice.field(size // 2, size // 2, 2)
+    via_field = field.in_pixels(size // 2, size // 2).grid(heights)
+    via_lattice = lattice.in_pixels(size // 2, size // 2).field(size // 2, size // 2, 2).grid(heights)
+    assert torch.allclose(via_field, via_lattice, rtol=0, atol=1e-9)
+    col, row = field.coords(heights, (size // 2, size // 2))  # positions in the half-size map, x + 1
+    assert torch.allclose(via_field[..., 0], col + 1, atol=1e-9)
+    assert torch.allclose(via_field[..., 1], row + 1, atol=1e-9)

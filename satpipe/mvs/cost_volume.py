@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import torch
 
+from satpipe.mvs.sampling import GridSampler, RowSampler, sampler_for
 from satpipe.mvs.warping import WarpField, warp_features
 
 #: voxels per block without autograd: 16-channel float32 buffers of 4 MiB
@@ -30,7 +31,8 @@ def variance_cost_volume(ref_feat: torch.Tensor, src_feats: list[torch.Tensor], 
     """Cost volume (B, C, h, w, M) float32 (channels-last memory) and coverage (B, 1, h, w, M) bool.
 
     ref_feat: (B, C, h, w). src_feats[i]: (B, C, hs_i, ws_i), the features of the source
-    window fields[i] maps into. heights: (B, M, h, w) hypotheses in metres, float64.
+    window fields[i] maps into, in their padded pixel positions (`WarpField.in_pixels(hs_i, ws_i)`).
+    heights: (B, M, h, w) hypotheses in metres, float64.
     src_masks[i]: optional (B, 1, hs_i, ws_i), 1 where source window i holds image pixels.
     The hypothesis axis is last so that 3D convolutions see large leading dimensions (fast
     CPU kernels). The coverage says which voxels at least one source sees.
@@ -42,11 +44,10 @@ def variance_cost_volume(ref_feat: torch.Tensor, src_feats: list[torch.Tensor], 
     hyp_all = heights.permute(0, 2, 3, 1)  # (B, h, w, M)
     inplace = not torch.is_grad_enabled()
     seen = torch.empty(B, 1, h, w, M, dtype=torch.bool, device=ref_feat.device)
-    ref_all = ref_feat.unsqueeze(-1)  # (B, C, h, w, 1)
+    # (B, C, h, w, 1), voxel-major like the warped features, so that sums run along memory
+    ref_all = ref_feat.permute(0, 2, 3, 1).contiguous().unsqueeze(3).permute(0, 4, 1, 2, 3)
     ref_sq_all = ref_all * ref_all
-    masks = src_masks or [None] * len(src_feats)
-    # channels-last sources: the 4 corners' channels grid_sample reads lie together in memory
-    src_feats = [f.contiguous(memory_format=torch.channels_last) for f in src_feats]
+    samplers = [sampler_for(f, m) for f, m in zip(src_feats, src_masks or [None] * len(src_feats))]
     fields = [f.to(ref_feat.dtype) for f in fields]
     for m0 in range(0, M, chunk):
         mc = min(chunk, M - m0)
@@ -55,8 +56,8 @@ def variance_cost_volume(ref_feat: torch.Tensor, src_feats: list[torch.Tensor], 
             r1 = min(r0 + rows, h)
             hyp = hyp_all[:, r0:r1, :, m0:m0 + mc].contiguous()  # (B, hb, w, mc)
             block = (slice(None), slice(None), slice(r0, r1), slice(None), slice(m0, m0 + mc))
-            count = _block_variance(ref_all[:, :, r0:r1], ref_sq_all[:, :, r0:r1], src_feats,
-                                    [f.rows(r0, r1) for f in fields], hyp, masks, out, block, inplace)
+            count = _block_variance(ref_all[:, :, r0:r1], ref_sq_all[:, :, r0:r1], samplers,
+                                    [f.rows(r0, r1) for f in fields], hyp, out, block, inplace)
             seen[block] = count > 1.5
     if not bool(seen.all()):
         out = _fill_unseen(out, seen, inplace)
@@ -80,9 +81,9 @@ def seen_around(seen: torch.Tensor, plane: torch.Tensor, radius: int) -> torch.T
     return ~(near & ~seen).any(dim=-1)
 
 
-def _block_variance(ref: torch.Tensor, ref_sq: torch.Tensor, src_feats: list[torch.Tensor],
-                    fields: list[WarpField], hyp: torch.Tensor, masks: list[torch.Tensor | None],
-                    out: torch.Tensor, block: tuple[slice, ...], inplace: bool) -> torch.Tensor | int:
+def _block_variance(ref: torch.Tensor, ref_sq: torch.Tensor, samplers: list[RowSampler | GridSampler],
+                    fields: list[WarpField], hyp: torch.Tensor, out: torch.Tensor, block: tuple[slice, ...],
+                    inplace: bool) -> torch.Tensor | int:
     """Write the variance of one block into out[block]; return its view counts.
 
     ref, ref_sq: (B, C, hb, w, 1) reference features and their squares; hyp: (B, hb, w, mc).
@@ -91,8 +92,8 @@ def _block_variance(ref: torch.Tensor, ref_sq: torch.Tensor, src_feats: list[tor
     total = total_sq = None
     whole = 1  # the reference and the sources that see every voxel of the block
     partial = None  # (B, 1, hb, w, mc): how many of the other sources see each voxel
-    for feat, field, mask in zip(src_feats, fields, masks):
-        warped, valid = warp_features(feat, field, hyp, mask)  # (B, C, hb, w, mc), (B, 1, hb, w, mc) or None
+    for sampler, field in zip(samplers, fields):
+        warped, valid = warp_features(sampler, field, hyp)  # (B, C, hb, w, mc), (B, 1, hb, w, mc) or None
         if total is None:
             total_sq = torch.addcmul(ref_sq, warped, warped)
             total = warped.add_(ref) if inplace else warped + ref
@@ -111,7 +112,7 @@ def _block_variance(ref: torch.Tensor, ref_sq: torch.Tensor, src_feats: list[tor
     count = whole if partial is None else (partial.add_(whole) if inplace else partial + whole)
     if inplace:
         mean = total.div_(count)
-        out[block] = total_sq.div_(count).sub_(mean.mul_(mean))  # a transposing copy: the fast kernel
+        out[block] = total_sq.div_(count).sub_(mean.mul_(mean))  # both voxel-major: a plain copy
     else:
         mean = total / count
         out[block] = total_sq / count - mean * mean

@@ -162,7 +162,9 @@ class TSSatMVSNet(nn.Module):
                                              range_scale=c.stage_range_scale(s),
                                              floor_gsd=c.radius_floor_gsd[s - 1])
             with record_function("cost_volume"):
-                fields = [lattice.field(h, w, scale) for lattice in lattices]
+                # each field in the padded pixel positions of its source's features at this stage
+                fields = [lattice.in_pixels(*f[s].shape[-2:]).field(h, w, scale)
+                          for lattice, f in zip(lattices, feats[1:])]
                 volume, seen = variance_cost_volume(ref_feat, [f[s] for f in feats[1:]], fields, hyp,
                                                     chunk=c.plane_chunk, src_masks=[m[s] for m in src_masks])
                 covered = seen.any(dim=-1)  # (B, 1, h, w): some source sees the pixel at some height

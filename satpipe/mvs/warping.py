@@ -12,7 +12,9 @@ and the RPC cost no longer grows with the number of pixels or hypotheses.
 
 Stage grids follow the pixel-centre convention: stage pixel (i, j) at scale f is full-res
 (col, row) = ((j + 0.5) f - 0.5, (i + 0.5) f - 0.5), which is what features.py produces.
-Coordinates handed to grid_sample are normalised for align_corners=False.
+Fields give positions normalised for grid_sample (align_corners=False), independent of the
+stage; `in_pixels` turns them into the pixel positions of one stage's source features, which
+satpipe.mvs.sampling samples.
 """
 
 from __future__ import annotations
@@ -24,10 +26,24 @@ import torch
 import torch.nn.functional as F
 
 from satpipe.geometry.rpc_torch import TorchRPC
+from satpipe.mvs.sampling import GridSampler, RowSampler
 
 _F64 = torch.float64
-#: a normalised sampling position far outside every window (zero padding gives exact zeros there)
-_FAR = complex(4.0, 4.0)
+
+
+def pixel_coefficients(coef: torch.Tensor, height: int, width: int, axis: int) -> torch.Tensor:
+    """Polynomial coefficients (B, K, ...) of normalised positions -> of padded pixel positions.
+
+    A normalised position g maps to x = (g + 1) W / 2 - 0.5 in a map of width W, whether that
+    is the window or its features at any stage scale; satpipe.mvs.sampling wants x + 1 (its
+    zero border). `axis` holds the coordinate pair (x, y); coefficient 0 (axis 1) is the constant.
+    """
+    shape = [1] * coef.dim()
+    shape[axis] = 2
+    scale = torch.tensor([width / 2.0, height / 2.0], dtype=coef.dtype, device=coef.device).view(shape)
+    out = coef * scale
+    out[:, 0] += (scale + 0.5).select(1, 0)
+    return out
 
 
 def stage_pixel_grid(h: int, w: int, scale: float, device=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -87,6 +103,13 @@ class WarpField:
         """
         return WarpField(coef=self.coef.to(dtype), mid=self.mid, half=self.half)
 
+    def in_pixels(self, height: int, width: int) -> "WarpField":
+        """The field giving padded pixel positions (x + 1, y + 1) in a (height, width) map of the window.
+
+        See `pixel_coefficients`; apply before `to(float32)`.
+        """
+        return WarpField(coef=pixel_coefficients(self.coef, height, width, -1), mid=self.mid, half=self.half)
+
     def rows(self, r0: int, r1: int) -> "WarpField":
         """The field of stage rows r0:r1 (a view, no copy)."""
         return WarpField(coef=self.coef[:, :, r0:r1], mid=self.mid, half=self.half)
@@ -109,6 +132,15 @@ class WarpLattice:
     step: float
     mid: torch.Tensor
     half: torch.Tensor
+
+    def in_pixels(self, height: int, width: int) -> "WarpLattice":
+        """The lattice of padded pixel positions in a (height, width) map (see `pixel_coefficients`).
+
+        Cheaper than WarpField.in_pixels on the field it gives: the lattice is small, and the
+        change commutes with the field's bilinear interpolation.
+        """
+        return WarpLattice(coef=pixel_coefficients(self.coef, height, width, 2), step=self.step, mid=self.mid,
+                           half=self.half)
 
     def field(self, h: int, w: int, scale: float) -> WarpField:
         """The warp field of an (h, w) stage grid at `scale`, by bilinear interpolation of the lattice."""
@@ -167,34 +199,29 @@ def build_warp_fields(ref: TorchRPC, srcs: list[TorchRPC], src_sizes: list[tuple
                                                                   step=step, degree=degree)]
 
 
-def warp_features(src_feat: torch.Tensor, field: WarpField, heights: torch.Tensor,
-                  src_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+def warp_features(sampler: RowSampler | GridSampler, field: WarpField,
+                  heights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Sample source features at the hypotheses.
 
-    src_feat: (B, C, hs, ws) features of the source window the field was built for.
-    heights: (B, h, w, M) float64 metres. src_mask: optional (B, 1, hs, ws), 1 where the
-    window holds image pixels (0 beyond the image's edges or on nodata).
+    sampler: the features (B, C, hs, ws) of the source window the field was built for, with
+    the window's optional mask (1 where it holds image pixels, 0 beyond the image's edges or
+    on nodata), satpipe.mvs.sampling; field: that window's field `in_pixels(hs, ws)`.
+    heights: (B, h, w, M) float64 metres.
     Returns features (B, C, h, w, M), zero where the hypothesis falls outside the window or
-    the mask, and a validity mask (B, 1, h, w, M) float32, or None when every hypothesis
-    falls inside the window and no mask is given (the common case, checked with one pass).
+    the mask, and a validity mask (B, 1, h, w, M) float32, or None when every hypothesis falls
+    inside the window and there is no mask (the common case, checked with one pass).
     """
-    B, C = src_feat.shape[:2]
-    _, h, w, M = heights.shape
-    gc = field.complex_grid(heights).to(src_feat.dtype.to_complex())  # (B, h, w, M) complex: gx + i gy
-    g = torch.view_as_real(gc)  # (B, h, w, M, 2), the same memory
-    lo, hi = torch.aminmax(g)  # NaN makes both NaN, and the test below False
-    if src_mask is None and bool(lo >= -1.0) and bool(hi <= 1.0):
-        out = F.grid_sample(src_feat, g.view(B, h, w * M, 2), mode="bilinear", padding_mode="zeros",
-                            align_corners=False)
-        return out.view(B, C, h, w, M), None
-    valid = torch.maximum(g[..., 0].abs(), g[..., 1].abs()) <= 1.0  # NaN compares False
-    # points outside (and NaN) go far outside, where zero padding gives exact zeros
-    gc.masked_fill_(~valid, _FAR)
-    if src_mask is not None:
-        inside = F.grid_sample(src_mask, g.view(B, h, w * M, 2), mode="bilinear", padding_mode="zeros",
-                               align_corners=False)
-        valid &= inside.view(B, h, w, M) > 0.5
-        gc.masked_fill_(~valid, _FAR)
-    out = F.grid_sample(src_feat, g.view(B, h, w * M, 2), mode="bilinear", padding_mode="zeros",
-                        align_corners=False)
-    return out.view(B, C, h, w, M), valid.unsqueeze(1).to(src_feat.dtype)
+    gc = field.complex_grid(heights).to(sampler.dtype.to_complex())
+    pos = torch.view_as_real(gc)  # (B, h, w, M, 2), the same memory: x + i y
+    lo, hi = torch.aminmax(pos.reshape(-1, 2), dim=0)  # NaN makes both NaN, and the tests below False
+    size = (sampler.width, sampler.height)
+    inside = all(bool(lo[k] >= 0.5) and bool(hi[k] <= size[k] + 0.5) for k in range(2))
+    if inside and not sampler.has_mask:
+        return sampler.features_at(sampler.locate(pos)), None
+    x, y = pos[..., 0], pos[..., 1]
+    valid = (x >= 0.5) & (x <= size[0] + 0.5) & (y >= 0.5) & (y <= size[1] + 0.5)  # NaN compares False
+    gc.masked_fill_(~valid, 0)  # the border's corner: a position every sampler takes
+    taps = sampler.locate(pos)
+    if sampler.has_mask:
+        valid &= sampler.mask_at(taps) > 0.5
+    return sampler.features_at(taps, valid), valid.unsqueeze(1).to(sampler.dtype)
