@@ -3,7 +3,7 @@
 A tile's forward pass holds, at its peak, the cost volume of its largest stage with the
 U-Net's activations on it (bytes per voxel), and the image features of the reference tile
 and of every source window (bytes per pixel: the 1, 1/2 and 1/4 pyramid levels and their
-channels-last copies). The constants are measured on CPU, float32, with the inference
+row tables). The constants are measured on CPU, float32, with the inference
 path (no autograd): `bench/infer.py --memory-model` runs single tiles of several sizes and
 view counts in fresh processes and fits them by least squares. `SAFETY` covers what the fit
 leaves out (allocator slack, the GDAL block cache, the rasters being written).
@@ -19,12 +19,12 @@ SCALES = (4, 2, 1)
 MIB = 1 << 20
 
 #: fitted by `bench/infer.py --memory-model` over 8 tiles of 256-1024 px, 2-3 views, three
-#: plane sets, when the forward pass also trimmed the heap after each stage; without those
-#: trims the peaks rose by up to 16 % and these constants times SAFETY still cover every
-#: measured one, the tightest by 5 % (docs/benchmarks.md, "## infer", run 7)
-BYTES_PER_VOXEL = 154.0
-BYTES_PER_PIXEL = 115.0
-FIXED_BYTES = 56.0 * MIB
+#: plane sets, after inference began sampling through row tables (satpipe.mvs.sampling:
+#: one zero-bordered copy of each source's features per stage); times SAFETY they cover
+#: every measured peak, the tightest by 15 % (docs/benchmarks.md, "## infer", run 11)
+BYTES_PER_VOXEL = 118.0
+BYTES_PER_PIXEL = 157.0
+FIXED_BYTES = 111.0 * MIB
 SAFETY = 1.25
 #: tiles are not shrunk below this side (smaller tiles are mostly overlap)
 MIN_TILE = 128
