@@ -98,8 +98,8 @@ class WarpField:
     def to(self, dtype: torch.dtype) -> "WarpField":
         """The field with its coefficients in `dtype`: float32 suffices for sampling.
 
-        The coefficients are grid_sample-normalised positions (|g| <= 1 in the window), so
-        float32 rounding is about 6e-8 of the window's half size: 2e-5 px in a 600-px window.
+        float32 rounds a position to about 6e-8 of its size: normalised (|g| <= 1), 2e-5 px in
+        a 600-px window; in pixels (`in_pixels`, how inference samples), 4e-5 px at 600 px.
         """
         return WarpField(coef=self.coef.to(dtype), mid=self.mid, half=self.half)
 
