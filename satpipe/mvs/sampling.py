@@ -79,7 +79,10 @@ class RowSampler:
         return (corners.mul_(taps.weight) @ ones).view(taps.shape)  # a product: twice a sum's speed over 4
 
     def features_at(self, taps: Taps, valid: torch.Tensor | None = None) -> torch.Tensor:
-        """Samples (B, C, *S), a view of voxel-major memory (B, *S, C); zero where `valid` (B, *S) is False."""
+        """Samples (B, C, *S), a view of voxel-major memory (B, *S, C); zero where `valid` (B, *S) is False.
+
+        With `valid`, the taps' weights are zeroed in place where it is False.
+        """
         weight = taps.weight if valid is None else taps.weight.mul_(valid.view(-1, 1))
         out = F.embedding_bag(taps.index, self.rows, per_sample_weights=weight, mode="sum")  # (n, C)
         out = out.view(*taps.shape, self.channels)
