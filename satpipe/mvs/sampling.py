@@ -40,8 +40,7 @@ class RowSampler:
     """Samples of features (B, C, hs, ws) (and optionally a mask (B, 1, hs, ws)) as weighted row sums."""
 
     def __init__(self, feat: torch.Tensor, mask: torch.Tensor | None = None):
-        B, C, hs, ws = feat.shape
-        self.batch, self.channels, self.height, self.width = B, C, hs, ws
+        self.channels, self.height, self.width = feat.shape[1:]
         self.dtype, self.has_mask = feat.dtype, mask is not None
         self.rows = _rows(feat)  # (B * (hs + 2) * (ws + 2), C)
         self.mask_rows = None if mask is None else _rows(mask.to(feat.dtype)).view(-1)
@@ -93,8 +92,7 @@ class GridSampler:
     """The same samples by grid_sample, for autograd: (B, C, *S) channels-first."""
 
     def __init__(self, feat: torch.Tensor, mask: torch.Tensor | None = None):
-        B, C, hs, ws = feat.shape
-        self.batch, self.channels, self.height, self.width = B, C, hs, ws
+        self.height, self.width = feat.shape[2:]
         self.dtype, self.has_mask = feat.dtype, mask is not None
         # channels-last: the 4 corners' channels grid_sample reads lie together in memory
         self.feat = feat.contiguous(memory_format=torch.channels_last)
