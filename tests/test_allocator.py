@@ -1,4 +1,8 @@
-"""release_freed_memory gives the free gaps of a fragmented heap back to the system."""
+"""release_freed_memory gives the free gaps of a fragmented heap back to the system;
+hold_freed_memory keeps freed blocks for reuse, so that memory asked for again needs no fresh pages."""
+
+import subprocess
+import sys
 
 import psutil
 import pytest
@@ -17,3 +21,40 @@ def test_free_gaps_inside_the_heap_stop_counting_as_resident():
     after = psutil.Process().memory_info().rss
     assert before - after > 100 * 2**20, f"only {(before - after) / 2**20:.0f} MiB returned"
     assert len(kept) == 200
+
+
+# In a fresh process (the settings are process-wide): page faults while a 24 MiB block is
+# allocated, written and freed ten times after one warm-up round, with hold_freed_memory.
+_REUSE = """
+import ctypes, resource
+from satpipe.mvs.allocator import hold_freed_memory
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype, libc.malloc.argtypes, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_size_t], [ctypes.c_void_p]
+held = hold_freed_memory()
+def once():
+    p = libc.malloc(24 << 20)
+    ctypes.memset(p, 1, 24 << 20)
+    libc.free(p)
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+once()
+start = faults()
+for _ in range(10):
+    once()
+print(held, faults() - start)
+"""
+
+
+def _faults() -> tuple[bool, int]:
+    out = subprocess.run([sys.executable, "-c", _REUSE], capture_output=True, text=True, check=True)
+    held, faults = out.stdout.split()
+    return held == "True", int(faults)
+
+
+def test_held_memory_is_reused_without_fresh_pages():
+    if not sys.platform.startswith("linux") or not release_freed_memory():
+        pytest.skip("not glibc")
+    held, faults = _faults()
+    assert held
+    # with glibc's defaults the block is mapped afresh at least once more (6144 faults seen)
+    assert faults < 100, faults

@@ -1,11 +1,15 @@
-"""Give the memory that finished work freed back to the system (glibc's `malloc_trim`).
+"""How inference's freed memory is kept for reuse and given back (glibc's `mallopt`, `malloc_trim`).
 
-glibc keeps freed blocks for reuse. Inference allocates volumes of a different size for
-every tile, source window and coarse pass, so its heaps fill with free gaps that still
-count as resident memory: without trimming, the RSS of one Pléiades run crept up tile after
-tile, well above what any single tile needs (docs/benchmarks.md, "## memory").
-`malloc_trim(0)` returns every whole free page; the gaps stay mapped and are faulted in
-again when reused. Where the C library has no `malloc_trim` (macOS, musl) this does nothing.
+Every tile allocates the same volumes again. Memory given back to the system and asked for
+again comes back as fresh pages, which the kernel faults in and zeroes: with glibc's
+defaults (and a trim after every tile) that was 13 % of the CPU time of a 4096² view, in
+the kernel. `hold_freed_memory` keeps freed blocks of up to 32 MiB in the heap for the next
+tile (larger ones are still mapped afresh); `release_freed_memory` (`malloc_trim(0)`) gives
+every whole free page back when a view or a stage is done. Between the two, the RSS stays at
+the peak of the tiles in flight, which the memory check plans for anyway; without the final
+trim the heaps would keep the gaps that tiles, source windows and coarse passes of different
+sizes leave, and the RSS of a long run would creep up (docs/benchmarks.md, "## memory").
+Where the C library is not glibc (macOS, musl) both do nothing.
 """
 
 from __future__ import annotations
@@ -17,18 +21,43 @@ import sys
 from typing import Callable
 
 
+#: mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+
+
 @functools.lru_cache(maxsize=1)
-def _malloc_trim() -> Callable[[int], int] | None:
+def _libc():
     if not sys.platform.startswith("linux"):
         return None
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        trim = libc.malloc_trim
-    except (OSError, AttributeError):
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
         return None
-    trim.argtypes = [ctypes.c_size_t]
-    trim.restype = ctypes.c_int
-    return trim
+
+
+def _function(name: str, argtypes: list) -> Callable | None:
+    libc = _libc()
+    fn = getattr(libc, name, None) if libc is not None else None
+    if fn is not None:
+        fn.argtypes, fn.restype = argtypes, ctypes.c_int
+    return fn
+
+
+def _malloc_trim() -> Callable[[int], int] | None:
+    return _function("malloc_trim", [ctypes.c_size_t])
+
+
+def hold_freed_memory() -> bool:
+    """Keep freed blocks up to 32 MiB in the heap, and up to 1 GiB free at its top, for reuse.
+
+    Process-wide and fixed from then on (glibc's own thresholds adapt to what was freed
+    last). False where the C library cannot.
+    """
+    mallopt = _function("mallopt", [ctypes.c_int, ctypes.c_int])
+    if mallopt is None:
+        return False
+    settings = ((_M_MMAP_THRESHOLD, 32 << 20), (_M_TRIM_THRESHOLD, 1 << 30), (_M_TOP_PAD, 64 << 20))
+    return all(mallopt(param, value) == 1 for param, value in settings)
 
 
 def release_freed_memory() -> bool:

@@ -31,7 +31,7 @@ from satpipe.errors import GeometryError, InputError, ResourceError
 from satpipe.geometry.rpc import RPCModel
 from satpipe.geometry.rpc_torch import TorchRPC
 from satpipe.io.raster import open_raster, read_intensity
-from satpipe.mvs.allocator import release_freed_memory
+from satpipe.mvs.allocator import hold_freed_memory, release_freed_memory
 from satpipe.mvs.model import SIZE_MULTIPLE, TSSatMVSNet
 from satpipe.mvs.radiometry import normalize_radiometry
 from satpipe.mvs.slope import slope_direction, slope_map
@@ -312,6 +312,8 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
         (tiles, ranges, windows), workers = _fit_memory(tile, plan, (tiles, ranges, windows), model.config.planes,
                                                         memory_limit_gib, ref.image, workers)
     workers = min(workers, len(tiles))
+    if device.type == "cpu":
+        hold_freed_memory()  # each tile reuses what the one before freed; given back after the view
     g = torch.tensor([gsd], dtype=torch.float64, device=device)
     n_valid = n_limit = 0
     with ExitStack() as stack:
@@ -375,6 +377,7 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
                 write_tile(*pending.popleft())
         while pending:
             write_tile(*pending.popleft())
+    release_freed_memory()
     total = ref.width * ref.height
     # with a coarse pass, only it searched the scene's whole range
     limit_share = coarse[2] if coarse is not None else ((n_limit / n_valid) if n_valid else 0.0)
@@ -403,8 +406,6 @@ def _forward_tile(model: TSSatMVSNet, images: list[np.ndarray], masks: list[np.n
             res["slope"] = slope_map(out["height"])[0, 0].cpu().numpy()
         if direction:
             res["slope_direction"] = slope_direction(out["height"])[0].cpu().numpy().astype(np.uint8)
-    del out  # the tile's tensors: freed before the heap is trimmed
-    release_freed_memory()
     return res
 
 
