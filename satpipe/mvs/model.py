@@ -146,7 +146,7 @@ class TSSatMVSNet(nn.Module):
         stages = []
         center = sigma = None
         # without autograd, each stage's volumes are freed as soon as they are used; the heap is
-        # trimmed once per tile (satpipe.mvs.inference), not here: a trim inside the pass
+        # trimmed once per view (satpipe.mvs.inference), not here: a trim inside the pass
         # returns pages the next stage faults in again, a quarter of the tile's time
         inference = not torch.is_grad_enabled()
         for s, scale in enumerate(SCALES):
