@@ -58,3 +58,40 @@ def test_held_memory_is_reused_without_fresh_pages():
     assert held
     # with glibc's defaults the block is mapped afresh at least once more (6144 faults seen)
     assert faults < 100, faults
+
+
+# In a fresh process: page faults of another thread's first 24 MiB block after the main
+# thread freed one of the same size, with hold_freed_memory.
+_SHARED = """
+import ctypes, resource, threading
+from satpipe.mvs.allocator import hold_freed_memory
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype, libc.malloc.argtypes, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_size_t], [ctypes.c_void_p]
+held = hold_freed_memory()
+def once():
+    p = libc.malloc(24 << 20)
+    ctypes.memset(p, 1, 24 << 20)
+    libc.free(p)
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+once()
+counts = []
+def other():
+    start = faults()
+    once()
+    counts.append(faults() - start)
+t = threading.Thread(target=other)
+t.start()
+t.join()
+print(held, counts[0])
+"""
+
+
+def test_threads_reuse_each_others_freed_memory():
+    if not sys.platform.startswith("linux") or not release_freed_memory():
+        pytest.skip("not glibc")
+    out = subprocess.run([sys.executable, "-c", _SHARED], capture_output=True, text=True, check=True)
+    held, faults = out.stdout.split()
+    assert held == "True"
+    # with a heap per thread (glibc's default) the new thread maps and faults its own block
+    assert int(faults) < 100, faults

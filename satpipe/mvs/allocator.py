@@ -4,7 +4,8 @@ Every tile allocates the same volumes again. Memory given back to the system and
 again comes back as fresh pages, which the kernel faults in and zeroes: with glibc's
 defaults (and a trim after every tile) that was 13 % of the CPU time of a 4096² view, in
 the kernel. `hold_freed_memory` keeps freed blocks of up to 32 MiB in the heap for the next
-tile (larger ones are still mapped afresh); `release_freed_memory` (`malloc_trim(0)`) gives
+tile (larger ones are still mapped afresh), in one heap that every thread draws from, so
+tiles side by side reuse each other's blocks; `release_freed_memory` (`malloc_trim(0)`) gives
 every whole free page back when a view or a stage is done. Between the two, the RSS stays at
 the peak of the tiles in flight, which the memory check plans for anyway; without the final
 trim the heaps would keep the gaps that tiles, source windows and coarse passes of different
@@ -22,7 +23,7 @@ from typing import Callable
 
 
 #: mallopt parameters (malloc.h)
-_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -2, -3, -8
 
 
 @functools.lru_cache(maxsize=1)
@@ -48,15 +49,19 @@ def _malloc_trim() -> Callable[[int], int] | None:
 
 
 def hold_freed_memory() -> bool:
-    """Keep freed blocks up to 32 MiB in the heap, and up to 1 GiB free at its top, for reuse.
+    """Keep freed blocks up to 32 MiB in the heap, and up to 1 GiB free at its top, for reuse by any thread.
 
-    Process-wide and fixed from then on (glibc's own thresholds adapt to what was freed
-    last). False where the C library cannot.
+    Threads started from then on share one heap (glibc's default gives threads heaps of
+    their own, up to 8 per core): tiles inferred side by side then reuse each other's freed
+    blocks, where each thread's heap would keep its own high-water mark. Process-wide and
+    fixed from then on (glibc's own thresholds adapt to what was freed last). False where
+    the C library cannot.
     """
     mallopt = _function("mallopt", [ctypes.c_int, ctypes.c_int])
     if mallopt is None:
         return False
-    settings = ((_M_MMAP_THRESHOLD, 32 << 20), (_M_TRIM_THRESHOLD, 1 << 30), (_M_TOP_PAD, 64 << 20))
+    settings = ((_M_MMAP_THRESHOLD, 32 << 20), (_M_TRIM_THRESHOLD, 1 << 30), (_M_TOP_PAD, 64 << 20),
+                (_M_ARENA_MAX, 1))
     return all(mallopt(param, value) == 1 for param, value in settings)
 
 
