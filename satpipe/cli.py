@@ -31,6 +31,9 @@ def _not_implemented(name: str):
 @click.option("-q", "--quiet", is_flag=True, help="Only errors.")
 def cli(debug: bool, verbose: int, quiet: bool) -> None:
     """satpipe: multi-view satellite images with RPC cameras to a georeferenced DSM."""
+    from satpipe.mvs.allocator import share_one_heap
+
+    share_one_heap()  # before any thread allocates: inference's workers reuse each other's memory
     _Context.debug = debug
     level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose, 2)]
     stderr = logging.StreamHandler(sys.stderr)

@@ -48,21 +48,31 @@ def _malloc_trim() -> Callable[[int], int] | None:
     return _function("malloc_trim", [ctypes.c_size_t])
 
 
+def share_one_heap() -> bool:
+    """Let every thread started from now on allocate from one heap (glibc's M_ARENA_MAX = 1).
+
+    glibc gives threads heaps of their own (up to 8 per core) and, once the limit is
+    reached, hands new threads the heaps already made; call it before any thread allocates
+    (satpipe's CLI does, first) so that inference's tile workers, started per view, reuse
+    each other's freed blocks. False where the C library cannot.
+    """
+    mallopt = _function("mallopt", [ctypes.c_int, ctypes.c_int])
+    return mallopt is not None and mallopt(_M_ARENA_MAX, 1) == 1
+
+
 def hold_freed_memory() -> bool:
     """Keep freed blocks up to 32 MiB in the heap, and up to 1 GiB free at its top, for reuse by any thread.
 
-    Threads started from then on share one heap (glibc's default gives threads heaps of
-    their own, up to 8 per core): tiles inferred side by side then reuse each other's freed
-    blocks, where each thread's heap would keep its own high-water mark. Process-wide and
-    fixed from then on (glibc's own thresholds adapt to what was freed last). False where
-    the C library cannot.
+    Threads started from then on share one heap (`share_one_heap`): tiles inferred side by
+    side then reuse each other's freed blocks, where each thread's heap would keep its own
+    high-water mark. Process-wide and fixed from then on (glibc's own thresholds adapt to
+    what was freed last). False where the C library cannot.
     """
     mallopt = _function("mallopt", [ctypes.c_int, ctypes.c_int])
     if mallopt is None:
         return False
-    settings = ((_M_MMAP_THRESHOLD, 32 << 20), (_M_TRIM_THRESHOLD, 1 << 30), (_M_TOP_PAD, 64 << 20),
-                (_M_ARENA_MAX, 1))
-    return all(mallopt(param, value) == 1 for param, value in settings)
+    settings = ((_M_MMAP_THRESHOLD, 32 << 20), (_M_TRIM_THRESHOLD, 1 << 30), (_M_TOP_PAD, 64 << 20))
+    return all(mallopt(param, value) == 1 for param, value in settings) and share_one_heap()
 
 
 def release_freed_memory() -> bool:
