@@ -23,46 +23,9 @@ def test_free_gaps_inside_the_heap_stop_counting_as_resident():
     assert len(kept) == 200
 
 
-# In a fresh process (the settings are process-wide): page faults while a 24 MiB block is
-# allocated, written and freed ten times after one warm-up round, with hold_freed_memory.
-_REUSE = """
-import ctypes, resource
-from satpipe.mvs.allocator import hold_freed_memory
-libc = ctypes.CDLL("libc.so.6")
-libc.malloc.restype, libc.malloc.argtypes, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_size_t], [ctypes.c_void_p]
-held = hold_freed_memory()
-def once():
-    p = libc.malloc(24 << 20)
-    ctypes.memset(p, 1, 24 << 20)
-    libc.free(p)
-def faults():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-once()
-start = faults()
-for _ in range(10):
-    once()
-print(held, faults() - start)
-"""
-
-
-def _faults() -> tuple[bool, int]:
-    out = subprocess.run([sys.executable, "-c", _REUSE], capture_output=True, text=True, check=True)
-    held, faults = out.stdout.split()
-    return held == "True", int(faults)
-
-
-def test_held_memory_is_reused_without_fresh_pages():
-    if not sys.platform.startswith("linux") or not release_freed_memory():
-        pytest.skip("not glibc")
-    held, faults = _faults()
-    assert held
-    # with glibc's defaults the block is mapped afresh at least once more (6144 faults seen)
-    assert faults < 100, faults
-
-
-# In a fresh process: page faults of another thread's first 24 MiB block after the main
-# thread freed one of the same size, with hold_freed_memory.
-_SHARED = """
+# Run in a fresh process (the settings are process-wide): hold_freed_memory, then `once`
+# allocates, writes and frees a 24 MiB block; `faults` counts the process's page faults.
+_PREAMBLE = """
 import ctypes, resource, threading
 from satpipe.mvs.allocator import hold_freed_memory
 libc = ctypes.CDLL("libc.so.6")
@@ -75,6 +38,18 @@ def once():
 def faults():
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 once()
+"""
+
+# faults of ten more rounds in the same thread
+_REUSE = _PREAMBLE + """
+start = faults()
+for _ in range(10):
+    once()
+print(held, faults() - start)
+"""
+
+# faults of another thread's first round
+_SHARED = _PREAMBLE + """
 counts = []
 def other():
     start = faults()
@@ -87,11 +62,18 @@ print(held, counts[0])
 """
 
 
-def test_threads_reuse_each_others_freed_memory():
+def _faults(script: str) -> tuple[bool, int]:
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    held, faults = out.stdout.split()
+    return held == "True", int(faults)
+
+
+@pytest.mark.parametrize("script", [_REUSE, _SHARED], ids=["same thread", "another thread"])
+def test_held_memory_is_reused_without_fresh_pages(script):
     if not sys.platform.startswith("linux") or not release_freed_memory():
         pytest.skip("not glibc")
-    out = subprocess.run([sys.executable, "-c", _SHARED], capture_output=True, text=True, check=True)
-    held, faults = out.stdout.split()
-    assert held == "True"
-    # with a heap per thread (glibc's default) the new thread maps and faults its own block
-    assert int(faults) < 100, faults
+    held, faults = _faults(script)
+    assert held
+    # with glibc's defaults the block is mapped afresh (6144 faults seen): in the same thread
+    # at least once more, in another thread in a heap of its own
+    assert faults < 100, faults
