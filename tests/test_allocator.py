@@ -1,5 +1,6 @@
 """release_freed_memory gives the free gaps of a fragmented heap back to the system;
-hold_freed_memory keeps freed blocks for reuse, so that memory asked for again needs no fresh pages."""
+hold_freed_memory keeps freed blocks for reuse by any thread, so that memory asked for again needs
+no fresh pages."""
 
 import subprocess
 import sys
