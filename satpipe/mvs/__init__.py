@@ -4,5 +4,5 @@ One idea per module: features (FPN), warping (RPC lattice warp), cost_volume, re
 (3D U-Net), regression (soft-argmin), hypotheses and sipm (stage ranges, slope-guided
 partition), slope, height_correction (HCM), losses, model (assembly), data, train,
 inference (tiling), radiometry, weights_file, memory (tile sizes that fit), allocator (freed memory
-back to the system).
+kept for reuse in one heap, then given back).
 """
