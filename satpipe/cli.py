@@ -17,6 +17,7 @@ from satpipe.errors import SatpipeError
 
 class _Context:
     debug = False
+    finished = False  # main() has returned or raised: a Ctrl-C from then on has nothing to interrupt
 
 
 def _not_implemented(name: str):
@@ -625,7 +626,11 @@ def console_main() -> None:
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where it is ignored
         signal.signal(signal.SIGINT, _interrupt_outside_imports)
     try:
-        main()
+        try:
+            main()
+        finally:
+            # from here on the handler raises nothing; one that lands before is caught below
+            _Context.finished = True
     except KeyboardInterrupt:
         _exit_interrupted(announce=True)
     except SystemExit as exc:
@@ -637,7 +642,8 @@ def console_main() -> None:
 
 
 def _interrupt_outside_imports(signum, frame) -> None:
-    """SIGINT handler: KeyboardInterrupt, except during an import, where the signal comes again later.
+    """SIGINT handler: KeyboardInterrupt, except during an import, where the signal comes again later,
+    and once main() has finished, when it is dropped.
 
     Importing a C++ extension (torch, open3d) runs Python code from its module
     initialisation; a KeyboardInterrupt raised there can escape as a C++ exception and abort
@@ -647,6 +653,8 @@ def _interrupt_outside_imports(signum, frame) -> None:
     import os
     import threading
 
+    if _Context.finished:
+        return
     while frame is not None:
         if frame.f_code.co_filename.startswith("<frozen importlib"):
             threading.Timer(0.05, os.kill, (os.getpid(), signum)).start()

@@ -57,6 +57,13 @@ elif sys.argv[1] == "as-main-returns":
         finally:
             ctrl_c()
     cli.main = main_then_ctrl_c
+elif sys.argv[1] == "as-the-handler-goes":  # after main, while SIGINT is being set to ignored
+    real_signal = signal.signal
+    def ctrl_c_then_signal(signum, handler):
+        if handler is signal.SIG_IGN:
+            ctrl_c()
+        return real_signal(signum, handler)
+    signal.signal = ctrl_c_then_signal
 else:  # during the interpreter's shutdown
     atexit.register(ctrl_c)
 sys.argv = ["satpipe", "--version"]
@@ -71,6 +78,10 @@ def test_a_late_ctrl_c_never_kills_the_command_by_its_signal():
     late = subprocess.run([sys.executable, "-c", _LATE_CTRL_C, "as-main-returns"], capture_output=True, text=True)
     assert late.returncode == 130, late.stderr  # not -2, the signal's own death
     assert "Traceback" not in late.stderr and late.stderr.strip().splitlines()[-1] == "satpipe: interrupted"
+    going = subprocess.run([sys.executable, "-c", _LATE_CTRL_C, "as-the-handler-goes"], capture_output=True,
+                           text=True)
+    assert going.returncode == 0, going.stderr  # finished: nothing left to interrupt
+    assert "Traceback" not in going.stderr and "satpipe" in going.stdout
     wrapped = subprocess.run([sys.executable, "-c", _LATE_CTRL_C, "wrapped"], capture_output=True, text=True)
     assert wrapped.returncode == 130, wrapped.stderr
     assert "Traceback" not in wrapped.stderr and wrapped.stderr.strip() == "satpipe: interrupted"
