@@ -355,3 +355,23 @@ def test_each_refined_stage_searches_its_own_range_scale(scene_dir, tmp_path, mo
     run_infer([scene_dir], tmp_path / "out2", InferConfig(weights=str(weights), tile=48, overlap=16, device="cpu",
                                                           range_prepass=0, model={"range_scale": 1.5}))
     assert set(seen) == {(8, 1.5), (4, 1.5)}
+
+
+def test_the_second_stage_reaches_the_first_stages_quantiles_when_asked(scene_dir, weights, tmp_path, monkeypatch):
+    import satpipe.mvs.model as model_module
+
+    reached, original = [], model_module.refined_hypotheses
+
+    def recording(*args, **kwargs):
+        reached.append((args[5], kwargs["extent"] is not None))  # (planes, an extent given)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(model_module, "refined_hypotheses", recording)
+    cfg = dict(weights=str(weights), tile=48, overlap=16, device="cpu", range_prepass=0, max_sources=1)
+    run_infer([scene_dir], tmp_path / "off", InferConfig(**cfg))
+    assert set(reached) == {(8, False), (4, False)}
+    reached.clear()
+    run_infer([scene_dir], tmp_path / "on", InferConfig(**cfg, model={"range_quantile": 0.05}))
+    assert set(reached) == {(8, True), (4, False)}  # stage 2 only
+    with pytest.raises(Exception, match="range_quantile"):
+        ModelConfig(range_quantile=0.5).validate()

@@ -7,7 +7,7 @@ from satpipe.mvs.features import FeaturePyramid
 from satpipe.mvs.height_correction import HeightCorrection
 from satpipe.mvs.hypotheses import first_stage_hypotheses, refined_hypotheses
 from satpipe.mvs.losses import downsample_truth, height_loss, slope_direction_loss, total_loss
-from satpipe.mvs.regression import regress_height
+from satpipe.mvs.regression import height_quantiles, regress_height
 from satpipe.mvs.regularization import CostRegularization
 from satpipe.mvs.sipm import partition_hypotheses, plane_split, uniform_hypotheses
 from satpipe.mvs.slope import VERTICAL, slope_direction, slope_extrema, slope_map
@@ -83,6 +83,37 @@ def test_stage_ranges_floor_cap_and_first_stage():
     huge = torch.full((1, 1, 4, 4), 1e4, dtype=F64)
     hyp = refined_hypotheses(centre, huge, lo, hi, gsd, 8, sipm=True, range_scale=1.5, floor_gsd=1.0)
     assert hyp.min() >= 500.0 - 20.0 and hyp.max() <= 900.0 + 20.0
+
+
+def test_quantiles_reach_a_second_mode_that_the_mean_and_spread_miss():
+    hyp = torch.arange(8, dtype=F64).view(1, 8, 1, 1) * 10.0  # 0, 10, ..., 70 m
+    prob = torch.zeros(1, 8, 1, 1)
+    prob[0, 1], prob[0, 6] = 0.1, 0.9  # a floor at 10 m under a rim at 60 m
+    low, high = height_quantiles(prob, hyp, 0.05)
+    assert (low.item(), high.item()) == (10.0, 60.0)
+    low, high = height_quantiles(prob, hyp, 0.2)  # the floor holds less than 20 %
+    assert (low.item(), high.item()) == (60.0, 60.0)
+    out = regress_height(torch.log(prob.clamp(min=1e-12)), hyp.float())
+    assert out["height"].item() - 1.5 * out["sigma"].item() > 10.0  # H - 1.5 sigma stays above the floor
+
+
+def test_a_range_stretched_to_an_extent_on_one_side():
+    lo, hi = torch.tensor([0.0], dtype=F64), torch.tensor([200.0], dtype=F64)
+    gsd = torch.tensor([2.0], dtype=F64)
+    centre = torch.full((1, 1, 1, 2), 100.0, dtype=F64)
+    sigma = torch.full((1, 1, 1, 2), 0.01, dtype=F64)  # the floor: r = 1 GSD = 2 m
+    kwargs = dict(range_scale=1.5, floor_gsd=1.0)
+    for sipm in (False, True):
+        plain = refined_hypotheses(centre, sigma, lo, hi, gsd, 8, sipm=sipm, **kwargs)
+        inside = (torch.full_like(centre, 99.0), torch.full_like(centre, 101.0))
+        assert torch.equal(refined_hypotheses(centre, sigma, lo, hi, gsd, 8, sipm=sipm, extent=inside, **kwargs),
+                           plain)
+        deep = (torch.full_like(centre, 60.0), torch.full_like(centre, 101.0))
+        hyp = refined_hypotheses(centre, sigma, lo, hi, gsd, 8, sipm=sipm, extent=deep, **kwargs)
+        assert (hyp.diff(dim=1) > 0).all()
+        assert hyp.min() <= 65.0 and hyp.max() <= 102.0  # bin-centred: the lowest half a bin above 60 m
+        if sipm:  # each side keeps its planes: the upper ones where they were
+            assert torch.equal(hyp[:, 4:], plain[:, 4:])
 
 
 def test_height_correction_starts_gaussian_and_keeps_constants():

@@ -4,7 +4,9 @@ Stage 1 samples the scene's height range [lo, hi] with M_1 bin-centred planes. L
 centre on the previous (corrected, upsampled) height H with half-range
 r = clamp(range_scale * sigma, floor, (hi - lo) / 2), the floor given in GSD units so that
 fine stages never collapse to nothing; hypotheses are placed by SIPM (slope-guided) or
-uniformly (baseline), then kept within the range widened by `margin`.
+uniformly (baseline), then kept within the range widened by `margin`. Optionally the range
+also reaches given heights below and above H (the previous stage's quantiles), each side
+on its own.
 """
 
 from __future__ import annotations
@@ -34,13 +36,22 @@ def stage_radius(sigma: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, gsd: t
 
 def refined_hypotheses(center: torch.Tensor, sigma: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
                        gsd: torch.Tensor, planes: int, *, sipm: bool, range_scale: float,
-                       floor_gsd: float) -> torch.Tensor:
-    """Hypotheses (B, M, h, w) float64 metres around centre H (B, 1, h, w) metres, sigma in metres."""
+                       floor_gsd: float, extent: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """Hypotheses (B, M, h, w) float64 metres around centre H (B, 1, h, w) metres, sigma in metres.
+
+    extent: heights (B, 1, h, w) metres the range must reach below and above H besides
+    H +/- r (`height_quantiles` of the previous stage), each side capped like r.
+    """
     radius = stage_radius(sigma, lo, hi, gsd, range_scale, floor_gsd)
+    radius_up = None
+    if extent is not None:
+        cap = ((hi - lo) / 2).view(-1, 1, 1, 1)
+        radius_up = torch.minimum(torch.maximum(radius, extent[1] - center), cap)
+        radius = torch.minimum(torch.maximum(radius, center - extent[0]), cap)
     if sipm:
         s_max, s_min = slope_extrema(center)
-        hyp = partition_hypotheses(center, radius, plane_split(s_max, s_min, planes), planes)
+        hyp = partition_hypotheses(center, radius, plane_split(s_max, s_min, planes), planes, radius_up)
     else:
-        hyp = uniform_hypotheses(center, radius, planes)
+        hyp = uniform_hypotheses(center, radius, planes, radius_up)
     pad = MARGIN * (hi - lo).view(-1, 1, 1, 1)
     return torch.maximum(torch.minimum(hyp, hi.view(-1, 1, 1, 1) + pad), lo.view(-1, 1, 1, 1) - pad)

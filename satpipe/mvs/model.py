@@ -27,7 +27,7 @@ from satpipe.mvs.cost_volume import seen_around, variance_cost_volume
 from satpipe.mvs.features import FeaturePyramid
 from satpipe.mvs.height_correction import HeightCorrection
 from satpipe.mvs.hypotheses import MARGIN, first_stage_hypotheses, refined_hypotheses
-from satpipe.mvs.regression import regress_height
+from satpipe.mvs.regression import height_quantiles, regress_height
 from satpipe.mvs.regularization import CostRegularization
 from satpipe.mvs.warping import build_warp_lattices
 
@@ -52,6 +52,8 @@ class ModelConfig:
     # stages 2-3 half-range = range_scale * sigma: one number for both, or [stage 2, stage 3]
     range_scale: float | list[float] = 1.5
     radius_floor_gsd: list[float] = field(default_factory=lambda: [4.0, 1.0])  # stages 2, 3
+    # stage 2 also reaches the first stage's q and 1 - q height quantiles (0: H +/- r alone)
+    range_quantile: float = 0.0
     warp_step: int = 32  # warp lattice spacing, full-resolution pixels
     warp_degree: int = 3  # warp polynomial degree in height
     plane_chunk: int = 16  # hypotheses warped at a time
@@ -78,6 +80,8 @@ class ModelConfig:
                               "model.slope_temperature must be positive")
         if self.warp_step < 1 or not 1 <= self.warp_degree <= 6 or self.plane_chunk < 1:
             raise ConfigError("model.warp_step >= 1, 1 <= warp_degree <= 6 and plane_chunk >= 1 are required")
+        if not 0.0 <= self.range_quantile < 0.5:
+            raise ConfigError(f"model.range_quantile must be in [0, 0.5), got {self.range_quantile}")
         if self.coverage_planes < -1:
             raise ConfigError(f"model.coverage_planes must be >= -1, got {self.coverage_planes}")
 
@@ -144,7 +148,7 @@ class TSSatMVSNet(nn.Module):
             lattices = build_warp_lattices(rpcs[0], rpcs[1:], src_sizes, H, W, lo - pad, hi + pad,
                                            step=c.warp_step, degree=c.warp_degree)
         stages = []
-        center = sigma = None
+        center = sigma = extent = None
         # without autograd, each stage's volumes are freed as soon as they are used; the heap is
         # trimmed once per view (satpipe.mvs.inference), not here: a trim inside the pass
         # returns pages the next stage faults in again, a quarter of the tile's time
@@ -158,9 +162,13 @@ class TSSatMVSNet(nn.Module):
                 else:
                     center_up = F.interpolate(center, size=(h, w), mode="bilinear", align_corners=False)
                     sigma_up = F.interpolate(sigma, size=(h, w), mode="bilinear", align_corners=False)
+                    reach = None
+                    if s == 1 and extent is not None:  # (B, 1, h, w) metres each, onto this stage's grid
+                        reach = tuple(F.interpolate(e, size=(h, w), mode="bilinear", align_corners=False)
+                                      for e in extent)
                     hyp = refined_hypotheses(center_up, sigma_up, lo, hi, gsd, c.planes[s], sipm=c.sipm,
                                              range_scale=c.stage_range_scale(s),
-                                             floor_gsd=c.radius_floor_gsd[s - 1])
+                                             floor_gsd=c.radius_floor_gsd[s - 1], extent=reach)
             with record_function("cost_volume"):
                 # each field in the padded pixel positions of its source's features at this stage
                 fields = [lattice.in_pixels(*f[s].shape[-2:]).field(h, w, scale)
@@ -182,6 +190,8 @@ class TSSatMVSNet(nn.Module):
                     height_rel = self.correction[s](height_rel)
             stages.append({"height": height_rel, "raw_height": out["height"], "sigma": out["sigma"],
                            "confidence": out["confidence"], "covered": covered})
+            if s == 0 and c.range_quantile > 0:
+                extent = height_quantiles(out["prob"].detach(), hyp, c.range_quantile)
             if s == 0:  # the most likely plane is one of the two outermost: the range may miss the terrain
                 best = out["prob"].argmax(dim=1, keepdim=True)
                 stages[0]["at_limit"] = (best <= 1) | (best >= c.planes[0] - 2)

@@ -21,3 +21,17 @@ def regress_height(logits: torch.Tensor, hypotheses: torch.Tensor) -> dict[str, 
     near = ((m - index).abs() <= 1.5).to(prob.dtype)
     confidence = (prob * near).sum(dim=1, keepdim=True)
     return {"prob": prob, "height": height, "sigma": sigma, "confidence": confidence}
+
+
+def height_quantiles(prob: torch.Tensor, hypotheses: torch.Tensor, q: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The hypotheses at which the cumulative probability first reaches q and 1 - q: (B, 1, h, w) each.
+
+    prob: (B, M, h, w) softmax over increasing hypotheses (B, M, h, w). Where a second mode
+    holds more than q of the mass (a gorge floor under the rim the stage favoured), the
+    quantiles reach it though the mean and spread do not.
+    """
+    cdf = prob.cumsum(dim=1)
+    last = prob.shape[1] - 1
+    low = (cdf < q).sum(dim=1, keepdim=True).clamp(max=last)
+    high = (cdf < 1.0 - q).sum(dim=1, keepdim=True).clamp(max=last)
+    return hypotheses.gather(1, low), hypotheses.gather(1, high)

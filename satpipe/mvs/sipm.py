@@ -24,18 +24,25 @@ def plane_split(s_max: torch.Tensor, s_min: torch.Tensor, planes: int, eps: floa
     return up.clamp(1, planes - 1)
 
 
-def partition_hypotheses(center: torch.Tensor, radius: torch.Tensor, n_up: torch.Tensor,
-                         planes: int) -> torch.Tensor:
-    """Hypotheses (B, M, h, w) from centre H, half-range r (B, 1, h, w) and the upper count n_up."""
+def partition_hypotheses(center: torch.Tensor, radius: torch.Tensor, n_up: torch.Tensor, planes: int,
+                         radius_up: torch.Tensor | None = None) -> torch.Tensor:
+    """Hypotheses (B, M, h, w) from centre H, half-range r (B, 1, h, w) and the upper count n_up.
+
+    radius_up: the upper part's extent where it differs from the lower one's (r below H,
+    radius_up above); None: r on both sides.
+    """
     m = torch.arange(planes, device=center.device, dtype=center.dtype).view(1, -1, 1, 1)
     n_down = (planes - n_up).to(center.dtype)
     n_up = n_up.to(center.dtype)
     lower = center - radius + (m + 0.5) * radius / n_down
-    upper = center + (m - n_down + 0.5) * radius / n_up
+    upper = center + (m - n_down + 0.5) * (radius if radius_up is None else radius_up) / n_up
     return torch.where(m < n_down, lower, upper)
 
 
-def uniform_hypotheses(center: torch.Tensor, radius: torch.Tensor, planes: int) -> torch.Tensor:
-    """The baseline: M bin-centred hypotheses over [H - r, H + r], (B, M, h, w)."""
+def uniform_hypotheses(center: torch.Tensor, radius: torch.Tensor, planes: int,
+                       radius_up: torch.Tensor | None = None) -> torch.Tensor:
+    """The baseline: M bin-centred hypotheses over [H - r, H + r] (H + radius_up above), (B, M, h, w)."""
     m = torch.arange(planes, device=center.device, dtype=center.dtype).view(1, -1, 1, 1)
-    return center - radius + (m + 0.5) * (2 * radius / planes)
+    if radius_up is None:
+        return center - radius + (m + 0.5) * (2 * radius / planes)
+    return center - radius + (m + 0.5) * ((radius + radius_up) / planes)
