@@ -190,9 +190,9 @@ class TSSatMVSNet(nn.Module):
                     height_rel = self.correction[s](height_rel)
             stages.append({"height": height_rel, "raw_height": out["height"], "sigma": out["sigma"],
                            "confidence": out["confidence"], "covered": covered})
-            if s == 0 and c.range_quantile > 0:
-                extent = height_quantiles(out["prob"].detach(), hyp, c.range_quantile)
             if s == 0:  # the most likely plane is one of the two outermost: the range may miss the terrain
+                if c.range_quantile > 0:
+                    extent = height_quantiles(out["prob"].detach(), hyp, c.range_quantile)
                 best = out["prob"].argmax(dim=1, keepdim=True)
                 stages[0]["at_limit"] = (best <= 1) | (best >= c.planes[0] - 2)
                 stages[0]["seen_around"] = seen_around(seen, best, c.coverage_planes)

@@ -43,6 +43,4 @@ def uniform_hypotheses(center: torch.Tensor, radius: torch.Tensor, planes: int,
                        radius_up: torch.Tensor | None = None) -> torch.Tensor:
     """The baseline: M bin-centred hypotheses over [H - r, H + r] (H + radius_up above), (B, M, h, w)."""
     m = torch.arange(planes, device=center.device, dtype=center.dtype).view(1, -1, 1, 1)
-    if radius_up is None:
-        return center - radius + (m + 0.5) * (2 * radius / planes)
-    return center - radius + (m + 0.5) * ((radius + radius_up) / planes)
+    return center - radius + (m + 0.5) * ((radius + (radius if radius_up is None else radius_up)) / planes)
