@@ -605,10 +605,18 @@ def main(argv: list[str] | None = None) -> None:
         click.echo("satpipe: error: out of memory (try a smaller --tile)", err=True)
         sys.exit(1)
     except Exception as exc:
+        if _is_gpu_out_of_memory(exc) and not _Context.debug:
+            click.echo("satpipe: error: out of GPU memory (try a smaller --tile, or --device cpu)", err=True)
+            sys.exit(1)
         if not _caused_by_interrupt(exc):
             raise
         click.echo("satpipe: interrupted", err=True)
         sys.exit(130)
+
+
+def _is_gpu_out_of_memory(exc: BaseException) -> bool:
+    """torch's CUDA out-of-memory error (a RuntimeError), told apart without importing torch."""
+    return any(k.__name__ == "OutOfMemoryError" and k.__module__.startswith("torch") for k in type(exc).__mro__)
 
 
 def console_main() -> None:

@@ -114,3 +114,20 @@ def test_a_ctrl_c_during_an_import_is_raised_once_the_import_is_done(tmp_path):
                           timeout=60, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert done.returncode == 0, done.stdout + done.stderr
     assert done.stdout.strip() == "after the import True"
+
+
+def test_gpu_out_of_memory_is_one_error_line(monkeypatch, capsys):
+    import pytest
+    import torch
+
+    import satpipe.cli as cli_module
+
+    def out_of_memory(**_):
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+
+    monkeypatch.setattr(cli_module.cli, "main", out_of_memory)
+    with pytest.raises(SystemExit) as stop:
+        cli_module.main(["infer"])
+    assert stop.value.code == 1
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == ["satpipe: error: out of GPU memory (try a smaller --tile, or --device cpu)"]

@@ -155,3 +155,20 @@ def test_learning_rate_schedule():
     assert [warm.factor(i) for i in range(5)] == [0.5, 1, 1, 1, 0.5]
     with pytest.raises(ConfigError):
         OptimConfig(warmup=-1).validate()
+
+
+def test_devices_resolve_and_cuda_keeps_float32_exact():
+    from satpipe.mvs.train import exact_float32_on_cuda, resolve_device
+
+    assert resolve_device("cpu").type == "cpu"
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="no CUDA device"):
+            resolve_device("cuda")
+    conv, matmul = torch.backends.cudnn.conv, torch.backends.cuda.matmul
+    before = conv.fp32_precision, matmul.fp32_precision
+    try:
+        exact_float32_on_cuda()
+        assert (conv.fp32_precision, matmul.fp32_precision) == ("ieee", "ieee")
+    finally:
+        conv.fp32_precision, matmul.fp32_precision = before

@@ -87,3 +87,26 @@ def test_cuda_matches_cpu():
     lon_c, lat_c = trpc.localization(col, row, alt)
     lon_g, lat_g = trpc.to("cuda").localization(col.cuda(), row.cuda(), alt.cuda())
     assert (lon_g.cpu() - lon_c).abs().max() < 1e-12
+
+
+def test_seed_fit_is_full_rank_at_one_height(monkeypatch):
+    """CUDA's least squares (QR) assumes full rank: a query at one height must not make the fit singular."""
+    import satpipe.geometry.rpc_torch as rpc_torch
+
+    real = torch.linalg.lstsq
+    ranks = []
+
+    def checked(A, B, **kw):
+        ranks.append(int(torch.linalg.matrix_rank(A).min()))
+        return real(A, B, **kw)
+
+    monkeypatch.setattr(rpc_torch.torch.linalg, "lstsq", checked)
+    trpc = TorchRPC.from_models(_models())
+    col = torch.rand(2, 500, dtype=torch.float64) * 500
+    row = torch.rand(2, 500, dtype=torch.float64) * 500
+    alt = torch.full((2, 500), 1000.0, dtype=torch.float64)
+    lon, lat = trpc.localization(col, row, alt)
+    assert ranks and min(ranks) == 4
+    for b, m in enumerate(_models()):
+        c, r = m.projection(lon[b].numpy(), lat[b].numpy(), alt[b].numpy())
+        assert np.abs(c - col[b].numpy()).max() < 1e-9 and np.abs(r - row[b].numpy()).max() < 1e-9

@@ -24,6 +24,9 @@ _BLOCK = 1 << 16
 
 _DTYPE = torch.float64
 
+#: smallest side of the box an affine localization seed is fitted on (normalised units)
+MIN_BOX = 1e-3
+
 
 def _monomials(L: torch.Tensor, P: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
     """(..., ) normalised lon, lat, height -> (..., 20) RPC00B monomials."""
@@ -171,7 +174,9 @@ class TorchRPC:
         ground centre, so the seed is good wherever the model is locally near-affine.
         """
         lo = [t.amin(1) for t in (cn, rn, H)]
-        hi = [t.amax(1) for t in (cn, rn, H)]
+        # a box at least MIN_BOX wide on every axis (a query at one height is flat in H): the
+        # fit is then of full rank, which CUDA's only least-squares driver (QR) assumes
+        hi = [torch.maximum(t.amax(1), l + MIN_BOX) for t, l in zip((cn, rn, H), lo)]
         corners = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)],
                                dtype=_DTYPE, device=self.device)  # (8, 3)
         box = [lo[d][:, None] + corners[None, :, d] * (hi[d] - lo[d])[:, None] for d in range(3)]

@@ -55,7 +55,7 @@ class CostRegularization(nn.Module):
         volume = volume.contiguous(memory_format=torch.channels_last_3d)
         x1 = self.c1(self.down1(volume))  # (B, base, h/2, w/2, M/2)
         x2 = self.c2(self.down2(x1))  # (B, 2base, h/4, w/4, M/4)
-        if torch.is_grad_enabled() or self.training:
+        if torch.is_grad_enabled() or self.training or volume.device.type != "cpu":
             x1 = x1 + self.up2(x2)
             x0 = volume + self.up1(x1)  # (B, C, h, w, M), channels-last memory
             out = self._logits(x0)

@@ -86,11 +86,26 @@ class TrainConfig:
 
 
 def resolve_device(name: str) -> torch.device:
+    """The torch device of a config's `device` ("auto", "cpu", "cuda"); on CUDA, float32 kept exact."""
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
         raise ConfigError("device 'cuda' was asked for but no CUDA device is available")
-    return torch.device(name)
+    device = torch.device(name)
+    if device.type == "cuda":
+        exact_float32_on_cuda()
+    return device
+
+
+def exact_float32_on_cuda() -> None:
+    """No TF32 in convolutions and matrix products (torch's default for cuDNN convolutions).
+
+    TF32 keeps 10 bits of mantissa: the height correction, a convolution of heights counted
+    in GSD above the range's bottom, would then move a height by up to 5e-4 of its value
+    (0.1 GSD at 200 GSD), and results would drift from the CPU's by 1e-3.
+    """
+    torch.backends.cudnn.conv.fp32_precision = "ieee"
+    torch.backends.cuda.matmul.fp32_precision = "ieee"
 
 
 def batch_to(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
