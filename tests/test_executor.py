@@ -76,3 +76,13 @@ def test_tile_memory_on_a_worker_is_capped_by_its_limit():
         headroom, available = client.submit(_tile_memory, 0, pure=False).result()
     assert 0 < headroom < 0.95 * limit
     assert available == pytest.approx(headroom, rel=0.2) and available < limit
+
+
+def test_scheduler_kind_names_what_a_spec_means():
+    from satpipe.pipelines.executor import scheduler_kind
+
+    assert scheduler_kind(None) == ("serial", None)
+    assert scheduler_kind("serial") == ("serial", None)
+    assert scheduler_kind("local") == ("local", None)
+    assert scheduler_kind("local:3") == ("local", 3)
+    assert scheduler_kind("tcp://10.0.0.1:8786") == ("address", "tcp://10.0.0.1:8786")

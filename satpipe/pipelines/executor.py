@@ -139,6 +139,11 @@ def _parse(spec: str | None) -> tuple[str, Any]:
     raise ConfigError(f"--scheduler {spec!r}: expected serial, local[:N] or tcp://HOST:PORT")
 
 
+def scheduler_kind(spec: str | None) -> tuple[str, Any]:
+    """What a scheduler spec names: ("serial", None), ("local", N or None for one per core) or ("address", URL)."""
+    return _parse(spec)
+
+
 def check_scheduler(spec: str | None) -> None:
     """Refuse a malformed scheduler spec (ConfigError) without starting anything."""
     _parse(spec)

@@ -184,7 +184,7 @@ def run_infer(inputs: Sequence[str | Path], outdir: str | Path, config: InferCon
     """
     from satpipe.mvs.inference import ViewInput, overlapping_sources, plan_tiles
     from satpipe.mvs.train import resolve_device
-    from satpipe.pipelines.executor import make_executor
+    from satpipe.pipelines.executor import make_executor, scheduler_kind
 
     config = config or InferConfig()
     config.validate()
@@ -196,7 +196,12 @@ def run_infer(inputs: Sequence[str | Path], outdir: str | Path, config: InferCon
     if len(scene.views) < 2:
         raise InputError("a scene needs at least two views for stereo", scene.root)
     device = resolve_device(config.device)
-    _, info = _load_model(config, device)  # refuses bad weights before anything is written
+    kind, workers = scheduler_kind(config.scheduler)
+    if device.type == "cuda" and kind == "local" and workers != 1:
+        log.warning("--scheduler %s: every local Dask worker loads the network and a tile onto the same GPU "
+                    "(local:1 or serial if it runs out of memory)", config.scheduler)
+    # refuses bad weights before anything is written; where workers infer, checked on the CPU
+    _, info = _load_model(config, device if kind == "serial" else resolve_device("cpu"))
     from satpipe.mvs.inference import check_matchable
 
     named = {pair.reference for pair in pairs} | {s.id for pair in pairs for s in pair.sources}
