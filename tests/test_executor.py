@@ -5,7 +5,7 @@ import os
 import pytest
 
 from satpipe.errors import ConfigError
-from satpipe.pipelines.executor import check_scheduler, make_executor, shared_executor
+from satpipe.pipelines.executor import check_scheduler, make_executor, scheduler_kind, shared_executor
 
 
 def _square(x):
@@ -79,8 +79,6 @@ def test_tile_memory_on_a_worker_is_capped_by_its_limit():
 
 
 def test_scheduler_kind_names_what_a_spec_means():
-    from satpipe.pipelines.executor import scheduler_kind
-
     assert scheduler_kind(None) == ("serial", None)
     assert scheduler_kind("serial") == ("serial", None)
     assert scheduler_kind("local") == ("local", None)
