@@ -7,8 +7,8 @@ so a view that covers only part of the tile still helps where it can; a voxel no
 sees gets the mean cost of its pixel's other hypotheses (neutral), not the variance 0 of
 the reference alone, which would read as a perfect match.
 
-The volume is built `chunk` hypotheses at a time. Without autograd each chunk is further
-cut into blocks of rows of about `BLOCK_VOXELS` voxels: the sum and the sum of squares over
+The volume is built `chunk` hypotheses at a time. Without autograd on CPU each chunk is
+further cut into blocks of rows of about `BLOCK_VOXELS` voxels: the sum and the sum of squares over
 the views are accumulated in place in the block's buffers, which stay in the CPU caches
 (a few MiB), and the variance is written straight into the channels-last volume. With
 autograd (training) a chunk is one block, out-of-place, as the backward pass needs.
@@ -51,7 +51,8 @@ def variance_cost_volume(ref_feat: torch.Tensor, src_feats: list[torch.Tensor], 
     fields = [f.to(ref_feat.dtype) for f in fields]
     for m0 in range(0, M, chunk):
         mc = min(chunk, M - m0)
-        rows = max(1, BLOCK_VOXELS // (B * w * mc)) if inplace else h
+        # blocks sized for CPU caches; a GPU takes the chunk whole (fewer launches and syncs)
+        rows = max(1, BLOCK_VOXELS // (B * w * mc)) if inplace and ref_feat.device.type == "cpu" else h
         for r0 in range(0, h, rows):
             r1 = min(r0 + rows, h)
             hyp = hyp_all[:, r0:r1, :, m0:m0 + mc].contiguous()  # (B, hb, w, mc)
