@@ -4,6 +4,8 @@ import signal
 import subprocess
 import sys
 
+import pytest
+
 COMMANDS = ["crop", "adjust", "select-views", "infer", "fuse-dsm", "evaluate", "run", "train",
             "synth", "demo", "rpc"]
 
@@ -117,7 +119,6 @@ def test_a_ctrl_c_during_an_import_is_raised_once_the_import_is_done(tmp_path):
 
 
 def test_gpu_out_of_memory_is_one_error_line(monkeypatch, capsys):
-    import pytest
     import torch
 
     import satpipe.cli as cli_module

@@ -8,7 +8,7 @@ import torch
 from satpipe.errors import ConfigError, InputError
 from satpipe.mvs.data import DataConfig
 from satpipe.mvs.model import ModelConfig, TSSatMVSNet
-from satpipe.mvs.train import OptimConfig, TrainConfig
+from satpipe.mvs.train import OptimConfig, TrainConfig, exact_float32_on_cuda, resolve_device
 from satpipe.mvs.weights_file import load_weights, save_weights
 from satpipe.pipelines.train import run_train
 from tests.mvs_testkit import write_scene_folder
@@ -158,8 +158,6 @@ def test_learning_rate_schedule():
 
 
 def test_devices_resolve_and_cuda_keeps_float32_exact():
-    from satpipe.mvs.train import exact_float32_on_cuda, resolve_device
-
     assert resolve_device("cpu").type == "cpu"
     assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
     if not torch.cuda.is_available():

@@ -102,8 +102,9 @@ def test_seed_fit_is_full_rank_at_one_height(monkeypatch):
 
     monkeypatch.setattr(rpc_torch.torch.linalg, "lstsq", checked)
     trpc = TorchRPC.from_models(_models())
-    col = torch.rand(2, 500, dtype=torch.float64) * 500
-    row = torch.rand(2, 500, dtype=torch.float64) * 500
+    rng = np.random.default_rng(3)
+    col = torch.tensor(rng.uniform(0, 500, (2, 500)))
+    row = torch.tensor(rng.uniform(0, 500, (2, 500)))
     alt = torch.full((2, 500), 1000.0, dtype=torch.float64)
     lon, lat = trpc.localization(col, row, alt)
     assert ranks and min(ranks) == 4
