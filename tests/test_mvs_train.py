@@ -170,3 +170,12 @@ def test_devices_resolve_and_cuda_keeps_float32_exact():
         assert (conv.fp32_precision, matmul.fp32_precision) == ("ieee", "ieee")
     finally:
         conv.fp32_precision, matmul.fp32_precision = before
+
+
+def test_auto_falls_back_to_the_cpu_when_a_listed_gpu_does_not_run(monkeypatch, caplog):
+    if torch.cuda.is_available():
+        pytest.skip("a working CUDA device is present")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # listed, but this build cannot run it
+    with caplog.at_level("WARNING"):
+        assert resolve_device("auto").type == "cpu"
+    assert "does not run" in caplog.text

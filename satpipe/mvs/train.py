@@ -88,13 +88,23 @@ class TrainConfig:
 def resolve_device(name: str) -> torch.device:
     """The torch device of a config's `device` ("auto", "cpu", "cuda"); on CUDA, float32 kept exact."""
     if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
+        name = "cuda" if torch.cuda.is_available() and _cuda_runs() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
         raise ConfigError("device 'cuda' was asked for but no CUDA device is available")
     device = torch.device(name)
     if device.type == "cuda":
         exact_float32_on_cuda()
     return device
+
+
+def _cuda_runs() -> bool:
+    """Whether a CUDA kernel runs: a GPU this torch build has no kernels for is listed but fails."""
+    try:
+        return (torch.ones(1, device="cuda") + 1).item() == 2.0
+    except Exception as exc:  # torch raises RuntimeError or AssertionError by build and driver
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        log.warning("a CUDA device is listed but does not run (%s); using the CPU", first)
+        return False
 
 
 def exact_float32_on_cuda() -> None:
