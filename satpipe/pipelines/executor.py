@@ -120,7 +120,9 @@ class _Borrowed(SerialExecutor):
         return self._inner.map(fn, items, on_done)
 
 
-def _parse(spec: str | None) -> tuple[str, Any]:
+def scheduler_kind(spec: str | None) -> tuple[str, Any]:
+    """What a scheduler spec names: ("serial", None), ("local", N or None for one per core) or
+    ("address", URL); a malformed spec is a ConfigError."""
     spec = (spec or "serial").strip()
     if spec == "serial":
         return "serial", None
@@ -139,14 +141,9 @@ def _parse(spec: str | None) -> tuple[str, Any]:
     raise ConfigError(f"--scheduler {spec!r}: expected serial, local[:N] or tcp://HOST:PORT")
 
 
-def scheduler_kind(spec: str | None) -> tuple[str, Any]:
-    """What a scheduler spec names: ("serial", None), ("local", N or None for one per core) or ("address", URL)."""
-    return _parse(spec)
-
-
 def check_scheduler(spec: str | None) -> None:
     """Refuse a malformed scheduler spec (ConfigError) without starting anything."""
-    _parse(spec)
+    scheduler_kind(spec)
 
 
 def make_executor(spec: str | None = "serial") -> SerialExecutor:
@@ -154,7 +151,7 @@ def make_executor(spec: str | None = "serial") -> SerialExecutor:
     key = (spec or "serial").strip()
     if key in _SHARED:
         return _Borrowed(_SHARED[key])
-    kind, arg = _parse(spec)
+    kind, arg = scheduler_kind(spec)
     if kind == "serial":
         return SerialExecutor()
     if kind == "local":
