@@ -175,7 +175,14 @@ def test_devices_resolve_and_cuda_keeps_float32_exact():
 def test_auto_falls_back_to_the_cpu_when_a_listed_gpu_does_not_run(monkeypatch, caplog):
     if torch.cuda.is_available():
         pytest.skip("a working CUDA device is present")
+    from satpipe.mvs import train
+
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # listed, but this build cannot run it
-    with caplog.at_level("WARNING"):
-        assert resolve_device("auto").type == "cpu"
-    assert "does not run" in caplog.text
+    train._cuda_runs.cache_clear()
+    try:
+        with caplog.at_level("WARNING"):
+            assert resolve_device("auto").type == "cpu"
+            assert resolve_device("auto").type == "cpu"
+    finally:
+        train._cuda_runs.cache_clear()
+    assert caplog.text.count("does not run") == 1

@@ -11,6 +11,7 @@ seed, epoch and position).
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -97,8 +98,11 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
+@functools.cache
 def _cuda_runs() -> bool:
-    """Whether a CUDA kernel runs: a GPU this torch build has no kernels for is listed but fails."""
+    """Whether a CUDA kernel runs: a GPU this torch build has no kernels for is listed but fails.
+
+    Asked once per process (every view's task resolves the device), so it warns once."""
     try:
         return (torch.ones(1, device="cuda") + 1).item() == 2.0
     except Exception as exc:  # torch raises RuntimeError or AssertionError by build and driver
