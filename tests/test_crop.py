@@ -291,6 +291,45 @@ def test_geojson_aoi(views, tmp_path):
         run_crop([views[0][0]], tmp_path / "y", CropConfig(geojson=str(tmp_path / "flat.geojson")))
 
 
+def test_no_aoi_crops_the_ground_every_view_sees(views, tmp_path, caplog):
+    hrange = (150.0, 250.0)
+    mid = 0.5 * sum(hrange)
+    with caplog.at_level("INFO"):
+        scene = run_crop([p for p, _, _ in views], tmp_path / "s", CropConfig(height_range=hrange))
+    assert "no AOI given" in caplog.text and "covers only" not in caplog.text
+    assert scene.info["crop"]["aoi_from"] == "overlap"
+    ring = np.asarray(scene.aoi["coordinates"][0])
+    # every vertex of the AOI lies inside every source image at mid height, and on the edge of one
+    # of them: the AOI is the whole common ground, not a part of it
+    on_edge = np.zeros(len(ring), dtype=bool)
+    for _, rpc, _ in views:
+        col, row = rpc.projection(ring[:, 0], ring[:, 1], mid)
+        col, row = col + 0.5, row + 0.5  # pixel centres are integers: the image spans -0.5 .. size - 0.5
+        assert np.all((col > -1e-6) & (col < 600 + 1e-6) & (row > -1e-6) & (row < 500 + 1e-6))
+        on_edge |= np.isclose(col, 0, atol=1e-6) | np.isclose(col, 600, atol=1e-6)
+        on_edge |= np.isclose(row, 0, atol=1e-6) | np.isclose(row, 500, atol=1e-6)
+    assert on_edge.all()
+    # each view's crop covers the AOI at every height of the range, clipped to the image
+    for view in scene.views:
+        x0, y0, w, h = view.extra["window"]
+        assert w > 500 and h > 400 and x0 >= 0 and y0 >= 0 and x0 + w <= 600 and y0 + h <= 500
+    assert cli("crop", *[p for p, _, _ in views], "--out", tmp_path / "c", "--height-range", 150, 250) == 0
+    assert load_scene(tmp_path / "c").view_ids == ["view0", "view1", "view2"]
+
+
+def test_no_aoi_with_a_view_that_shares_no_ground(views, tmp_path, capsys):
+    far = affine_rpc(600, 500, shift=(5000, 0))
+    make_image(tmp_path / "far.tif", 600, 500, far)
+    images = [views[0][0], tmp_path / "far.tif", views[1][0]]
+    args = ["crop", *images, "--out", tmp_path / "s", "--height-range", 150, 250]
+    assert cli(*args) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "far.tif" in err and "shares no ground" in err, err
+    assert not (tmp_path / "s" / "scene.json").exists()
+    assert cli(*args, "--skip-missing") == 0
+    assert load_scene(tmp_path / "s").view_ids == ["view0", "view1"]
+
+
 # ---------------------------------------------------------------------------- bad input
 def test_aoi_outside_a_view_fails_or_is_skipped(views, tmp_path, caplog):
     far = affine_rpc(600, 500, shift=(5000, 0))
@@ -318,8 +357,7 @@ def test_cli_error_messages_and_codes(views, tmp_path, capsys):
         (["--bbox", bbox[2], bbox[1], bbox[0], bbox[3]], 1, "inverted"),
         (["--window", 10, 10, 0, 5], 1, "no pixels"),
         (["--bbox", *bbox, "--height-range", 300, 100], 1, "inverted"),
-        ([], 2, "exactly one of"),
-        (["--bbox", *bbox, "--window", 0, 0, 10, 10], 2, "exactly one of"),
+        (["--bbox", *bbox, "--window", 0, 0, 10, 10], 2, "not several"),
         (["--bbox", *bbox, "--tile", 100, "--overlap", 100], 2, "--overlap"),
     ]
     for extra, code, message in cases:

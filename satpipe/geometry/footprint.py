@@ -198,6 +198,30 @@ def overlap_fraction(ring_a, ring_b, *, lonlat: bool = True) -> float:
     return abs(polygon_area(inter)) / area_a if inter else 0.0
 
 
+def common_footprint(views, alt: float) -> tuple[list[tuple[float, float]], list[int]]:
+    """The ground every view sees at height `alt`: the first view's footprint cut by the others'.
+
+    views: (rpc, width, height) per view. Returns the closed lon/lat ring and the indices of
+    the views whose footprint shares no ground with the first one's (left out of the cut).
+    Footprints are taken by their four corners, so each is convex and the cut exact (the cut
+    is affine-invariant, so lon/lat degrees serve as well as metres).
+    """
+    rpc0, w0, h0 = views[0]
+    first = footprint(rpc0, w0, h0, alt)
+    ring = first
+    apart: list[int] = []
+    for i, (rpc, width, height) in enumerate(views[1:], start=1):
+        other = footprint(rpc, width, height, alt)
+        if overlap_fraction(first, other) == 0.0:
+            apart.append(i)
+            continue
+        ring = clip_polygon(ring, other)
+        if not ring:
+            raise GeometryError("the views share no common ground: each overlaps the first view, "
+                                "but not all of them the same part of it")
+    return ring, apart
+
+
 def bbox_ring(min_lon: float, min_lat: float, max_lon: float, max_lat: float) -> list[tuple[float, float]]:
     """A lon/lat bounding box as a closed counter-clockwise ring."""
     return [(min_lon, min_lat), (max_lon, min_lat), (max_lon, max_lat), (min_lon, max_lat), (min_lon, min_lat)]

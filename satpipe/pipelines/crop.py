@@ -3,7 +3,8 @@
 For each view, the image window covering the AOI at every height of the scene's height
 range (plus a margin) is read block by block (memory does not grow with the image) and
 written to `images/<id>.tif` with the cropped RPC in its tags, plus `images/<id>.rpc`.
-`scene.json` comes last. With `tile`, the AOI (in the first view's pixel grid) is cut into
+`scene.json` comes last. Without an AOI the scene is the ground every view sees (the first
+view's footprint cut by the others', at the middle of the height range). With `tile`, the AOI (in the first view's pixel grid) is cut into
 overlapping tiles, one scene folder each, indexed by `tiles.json`.
 """
 
@@ -31,7 +32,9 @@ from satpipe.geometry.angles import ground_sampling_distance, incidence_angles
 from satpipe.geometry.footprint import (
     Window,
     bbox_ring,
+    common_footprint,
     densify_ring,
+    footprint,
     image_window,
     polygon_area,
     ring_bounds,
@@ -54,7 +57,8 @@ EARTH_HEIGHTS = (-1000.0, 10000.0)
 
 @dataclass
 class CropConfig:
-    """Options of `satpipe crop`; exactly one of bbox, geojson, window gives the AOI."""
+    """Options of `satpipe crop`; at most one of bbox, geojson, window gives the AOI (none: the
+    ground every view sees)."""
 
     bbox: tuple[float, float, float, float] | None = None  # min_lon, min_lat, max_lon, max_lat
     geojson: str | None = None  # a GeoJSON file holding one lon/lat polygon
@@ -71,9 +75,9 @@ class CropConfig:
 
     def validate(self) -> None:
         given = [name for name in ("bbox", "geojson", "window") if getattr(self, name) is not None]
-        if len(given) != 1:
-            raise ConfigError("give exactly one of --bbox, --geojson, --window"
-                              + (f" (got {', '.join('--' + g for g in given)})" if given else ""))
+        if len(given) > 1:
+            raise ConfigError(f"give one of --bbox, --geojson, --window, not several "
+                              f"(got {', '.join('--' + g for g in given)})")
         if self.height_range is not None and self.dem is not None:
             raise ConfigError("give --height-range or --dem, not both")
         if self.margin < 0:
@@ -106,7 +110,7 @@ class AreaOfInterest:
 
     ring: list[tuple[float, float]] | None = None
     ref_window: Window | None = None
-    source: str = ""  # "bbox", "geojson", "window", "tile"
+    source: str = ""  # "bbox", "geojson", "window", "tile", "overlap" (none given)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -255,8 +259,8 @@ def read_geojson_aoi(path: str | Path) -> list[tuple[float, float]]:
     return _check_ring(ring, path)
 
 
-def build_aoi(config: CropConfig) -> AreaOfInterest:
-    """The AOI the config asks for (a ring, or a window of the reference view)."""
+def build_aoi(config: CropConfig) -> AreaOfInterest | None:
+    """The AOI the config asks for (a ring, or a window of the reference view); None: none given."""
     if config.bbox is not None:
         min_lon, min_lat, max_lon, max_lat = config.bbox
         if not (min_lon < max_lon and min_lat < max_lat):
@@ -266,10 +270,29 @@ def build_aoi(config: CropConfig) -> AreaOfInterest:
         return AreaOfInterest(ring=_check_ring(bbox_ring(*config.bbox), None), source="bbox")
     if config.geojson is not None:
         return AreaOfInterest(ring=read_geojson_aoi(config.geojson), source="geojson")
+    if config.window is None:
+        return None
     x, y, w, h = config.window
     if w <= 0 or h <= 0:
         raise GeometryError(f"empty AOI: window {tuple(config.window)} has no pixels (expected X Y W H)")
     return AreaOfInterest(ref_window=(x, y, w, h), source="window")
+
+
+def overlap_aoi(sources: Sequence[SourceView], hrange: tuple[float, float], skip_missing: bool) -> AreaOfInterest:
+    """No AOI given: the ground every view sees at the middle of the height range."""
+    alt = 0.5 * (hrange[0] + hrange[1])
+    try:
+        ring, apart = common_footprint([(s.rpc, s.width, s.height) for s in sources], alt)
+    except GeometryError as exc:
+        raise GeometryError(f"{exc.problem} (give an AOI: --bbox, --geojson or --window)",
+                            sources[0].path) from None
+    if apart and not skip_missing:
+        other = sources[apart[0]]
+        raise GeometryError(f"view {other.id!r} shares no ground with the first view {sources[0].id!r} "
+                            f"at {alt:.0f} m (use --skip-missing to drop it, or give an AOI)", other.path)
+    lon0, lat0, lon1, lat1 = ring_bounds(ring)
+    log.info("no AOI given: the ground the views share, lon %.5f..%.5f, lat %.5f..%.5f", lon0, lon1, lat0, lat1)
+    return AreaOfInterest(ring=_check_ring(ring, sources[0].path), source="overlap")
 
 
 # ----------------------------------------------------------------- height range
@@ -413,7 +436,7 @@ def _plan_windows(sources: Sequence[SourceView], aoi: AreaOfInterest, hrange: tu
                 continue
             raise GeometryError(f"the AOI lies outside view {src.id!r} (use --skip-missing to drop it)", src.path)
         coverage = (clipped[2] * clipped[3]) / (wanted[2] * wanted[3])
-        if coverage < 1.0:
+        if coverage < 1.0 and aoi.source != "overlap":  # the views' common ground is cut to them by design
             log.warning("view %r covers only %.1f%% of the AOI window (%dx%d of %dx%d px)", src.id,
                         math.floor(1000 * coverage) / 10, clipped[2], clipped[3], wanted[2], wanted[3])
         planned.append(_Planned(src, clipped, coverage))
@@ -541,7 +564,11 @@ def run_crop(inputs: Sequence[str | Path], outdir: str | Path, config: CropConfi
             raise GeometryError(f"height range {hrange} is empty or inverted (expected MIN MAX, MIN < MAX)")
         info = {"height_range_from": "user"}
     elif config.dem is not None:
-        rough = aoi.ring or window_footprint(sources[0].rpc, aoi.ref_window, sources[0].rpc.alt_offset, points_per_edge=4)
+        first = sources[0]
+        if aoi is None:
+            rough = footprint(first.rpc, first.width, first.height, first.rpc.alt_offset, points_per_edge=4)
+        else:
+            rough = aoi.ring or window_footprint(first.rpc, aoi.ref_window, first.rpc.alt_offset, points_per_edge=4)
         hrange = dem_height_range(config.dem, rough, config.dem_margin)
         info = {"height_range_from": "dem", "dem": str(Path(config.dem).resolve()), "dem_margin_m": config.dem_margin}
     else:
@@ -551,6 +578,8 @@ def run_crop(inputs: Sequence[str | Path], outdir: str | Path, config: CropConfi
         raise GeometryError(f"height range [{hrange[0]:g}, {hrange[1]:g}] m (from the {info['height_range_from']}) "
                             f"reaches beyond the Earth's surface heights [{EARTH_HEIGHTS[0]:g}, {EARTH_HEIGHTS[1]:g}] "
                             "m (ellipsoidal): a unit (feet?) or typing error", config.dem)
+    if aoi is None:
+        aoi = overlap_aoi(sources, hrange, config.skip_missing)
     try:
         if config.tile is not None:
             return _tiled(sources, aoi, hrange, outdir, config, info)

@@ -85,7 +85,8 @@ def choose_pairs(scene: Scene, config: SelectViewsConfig) -> list[Pair]:
         if not chosen:
             log.warning("view %r: no usable source view (coverage, angles); left out of pairs.json", ref.id)
             continue
-        if len(chosen) < config.n_views - 1:
+        others = len(scene.views) - 1  # a scene of fewer views than asked for is no cause for a warning
+        if len(chosen) < min(config.n_views - 1, others):
             log.warning("view %r: only %d usable source view(s) of the %d asked for", ref.id, len(chosen),
                         config.n_views - 1)
         pairs.append(Pair(reference=ref.id,

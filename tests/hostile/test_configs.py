@@ -90,7 +90,8 @@ def test_run_config_unknown_top_key(capsys, tmp_path, good_scene):
 
 @pytest.mark.parametrize("args,needle", [
     (["crop", "{v0}", "{v1}", *BBOX_ARGS, "--margin", "-3"], "--margin must be >= 0"),
-    (["crop", "{v0}", "{v1}", "--out", "{out}"], "exactly one of --bbox, --geojson, --window"),
+    (["crop", "{v0}", "{v1}", "--out", "{out}", *BBOX_ARGS, "--window", "0", "0", "8", "8"],
+     "one of --bbox, --geojson, --window, not several"),
     (["infer", "{scene}", "--tile", "50"], "tile must be a multiple of 16"),
     (["infer", "{scene}", "--tile", "64"], "overlap must be in [0, tile"),
     (["fuse-dsm", "{scene}", "--resolution", "-1"], "must be > 0 metres"),
