@@ -146,7 +146,7 @@ EXAMPLES = [
             "satpipe rpc convert example/images/v0.tif v0.rpc --format rpc170"),
     Example("rpc convert", "Into the GeoTIFF tags of a copy of an image's pixels.",
             "satpipe rpc convert v0.RPB v0_with_rpc.tif --image example/images/v0.tif"),
-    Example("crop", "Three views over a lon/lat box; the height range comes from the RPCs.",
+    Example("crop", "Three views over a lon/lat box; the height range from their matches.",
             f"satpipe crop {VIEWS} {AOI} --out crop"),
     Example("crop", "No AOI: the ground all three views share, over a known height range.",
             f"satpipe crop {VIEWS} --height-range 1050 1300 --out crop-all"),

@@ -52,7 +52,8 @@ def cli(debug: bool, verbose: int, quiet: bool) -> None:
 @click.option("--window", nargs=4, type=int, default=None, metavar="X Y W H",
               help="AOI as a pixel window of the first image.")
 @click.option("--height-range", nargs=2, type=float, default=None, metavar="MIN MAX",
-              help="Scene heights in ellipsoidal metres (default: from --dem, else from the RPCs).")
+              help="Scene heights in ellipsoidal metres (default: from --dem, else where the views' "
+                   "matches meet inside the RPCs' range).")
 @click.option("--dem", type=click.Path(dir_okay=False), default=None,
               help="GeoTIFF DEM (ellipsoidal heights) giving the height range over the AOI.")
 @click.option("--dem-margin", type=float, default=None, help="Metres added around the DEM's range (default 50).")

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import rasterio
-from rasterio.enums import ColorInterp
+from rasterio.enums import ColorInterp, Resampling
 from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 from rasterio.windows import Window
 
@@ -73,9 +73,12 @@ def read_band(path: str | os.PathLike, window: tuple[int, int, int, int] | None 
     return arr if dtype is None else arr.astype(dtype, copy=False)
 
 
-def read_intensity(ds, window: Window | None = None, *, saturated: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def read_intensity(ds, window: Window | None = None, *, saturated: bool = False,
+                   out_shape: tuple[int, int] | None = None, resampling=None) -> tuple[np.ndarray, np.ndarray]:
     """(h, w) float32 intensity of an open image (a window of it) and its (h, w) valid mask.
 
+    out_shape (h, w) reads the window resampled to that size (rasterio `resampling`,
+    nearest by default).
     One band: that band. Several (RGB, multispectral): the mean of the bands, so that no
     colour is favoured and the noise averages down; an alpha band is not a colour, and a
     pixel it gives 0 is invalid. A pixel is valid where every band is finite and not that
@@ -84,7 +87,9 @@ def read_intensity(ds, window: Window | None = None, *, saturated: bool = False)
     """
     alpha = [i + 1 for i, ci in enumerate(ds.colorinterp) if ci == ColorInterp.alpha]
     bands = [b for b in range(1, ds.count + 1) if b not in alpha] or [1]
-    arr = ds.read(bands, window=window)  # (n, h, w)
+    size = {} if out_shape is None else {"out_shape": (len(bands), *out_shape),
+                                         "resampling": resampling or Resampling.nearest}
+    arr = ds.read(bands, window=window, **size)  # (n, h, w)
     valid = np.ones(arr.shape[1:], dtype=bool)
     for k, b in enumerate(bands):
         nodata = ds.nodatavals[b - 1]
@@ -95,7 +100,8 @@ def read_intensity(ds, window: Window | None = None, *, saturated: bool = False)
     values = arr[0].astype(np.float32) if len(bands) == 1 else arr.mean(axis=0, dtype=np.float32)
     valid &= np.isfinite(values)
     if alpha and alpha[0] not in bands:
-        valid &= ds.read(alpha[0], window=window) != 0
+        alpha_size = {} if out_shape is None else {"out_shape": out_shape, "resampling": Resampling.nearest}
+        valid &= ds.read(alpha[0], window=window, **alpha_size) != 0
     return values, valid
 
 

@@ -4,8 +4,10 @@ For each view, the image window covering the AOI at every height of the scene's 
 range (plus a margin) is read block by block (memory does not grow with the image) and
 written to `images/<id>.tif` with the cropped RPC in its tags, plus `images/<id>.rpc`.
 `scene.json` comes last. Without an AOI the scene is the ground every view sees (the first
-view's footprint cut by the others', at the middle of the height range). With `tile`, the AOI (in the first view's pixel grid) is cut into
-overlapping tiles, one scene folder each, indexed by `tiles.json`.
+view's footprint cut by the others', at the middle of the height range); without a height
+range or a DEM, the range is where the views' sparse matches meet
+(satpipe.adjustment.height_prior). With `tile`, the AOI (in the first view's pixel grid) is
+cut into overlapping tiles, one scene folder each, indexed by `tiles.json`.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 from rasterio.windows import Window as RioWindow
 
 from satpipe import __version__
+from satpipe.adjustment.height_prior import ViewPatch, matched_height_range
 from satpipe.config import save_config
 from satpipe.errors import ConfigError, GeometryError, InputError, SatpipeError
 from satpipe.geometry.angles import ground_sampling_distance, incidence_angles
@@ -66,6 +69,8 @@ class CropConfig:
     height_range: tuple[float, float] | None = None  # ellipsoidal metres; default from dem or RPCs
     dem: str | None = None  # GeoTIFF DEM (ellipsoidal heights) giving the height range over the AOI
     dem_margin: float = 50.0  # metres added below and above the DEM's min/max
+    #: with neither: narrow the RPCs' height range to where the views' sparse matches meet
+    heights_from_matches: bool = True
     margin: int = 16  # pixels added around each view's window
     skip_missing: bool = False  # drop views that do not see the AOI instead of failing
     overwrite: bool = False
@@ -296,6 +301,37 @@ def overlap_aoi(sources: Sequence[SourceView], hrange: tuple[float, float], skip
 
 
 # ----------------------------------------------------------------- height range
+def _matched_height_range(sources: Sequence[SourceView], aoi: AreaOfInterest | None, rpc_range: tuple[float, float],
+                          config: CropConfig) -> tuple[tuple[float, float], dict[str, Any]]:
+    """The RPCs' height range narrowed to the heights the views' matches meet at, when they agree."""
+    first = sources[0]
+    lo, hi = rpc_range
+    if aoi is None:
+        wanted: Window = (0, 0, first.width, first.height)
+    elif aoi.ref_window is not None:
+        wanted = aoi.ref_window
+    else:
+        wanted = image_window(first.rpc, aoi.ring, lo, hi, config.margin)
+    window = window_intersection(wanted, first.width, first.height)
+    others = []
+    for src in sources[1:] if window is not None else []:
+        seen = window_intersection(view_window(first.rpc, window, src.rpc, lo, hi, config.margin),
+                                   src.width, src.height)
+        if seen is not None:
+            others.append(ViewPatch(src.path, src.rpc, seen))
+    estimate = matched_height_range(ViewPatch(first.path, first.rpc, window), others, rpc_range) if others else None
+    fallback = {"height_range_from": "rpc"}
+    if estimate is None:
+        log.warning("the views' matches give no height range: searching the RPCs' whole range [%.0f, %.0f] m "
+                    "(give --height-range or --dem)", lo, hi)
+        return rpc_range, fallback
+    log.info("height range from %d matches: [%.1f, %.1f] m (median %.1f m; the RPCs allow [%.0f, %.0f] m)",
+             estimate.matches, estimate.low, estimate.high, estimate.median, lo, hi)
+    return (estimate.low, estimate.high), {"height_range_from": "matches", "matches": estimate.matches,
+                                           "matched_median_height": round(estimate.median, 3),
+                                           "rpc_height_range": [float(lo), float(hi)]}
+
+
 def rpc_height_range(sources: Sequence[SourceView]) -> tuple[float, float]:
     """The heights every view's RPC is fitted for (alt_offset ± alt_scale), intersected."""
     lo = max(s.rpc.alt_offset - abs(s.rpc.alt_scale) for s in sources)
@@ -574,6 +610,8 @@ def run_crop(inputs: Sequence[str | Path], outdir: str | Path, config: CropConfi
     else:
         hrange = rpc_height_range(sources)
         info = {"height_range_from": "rpc"}
+        if config.heights_from_matches and len(sources) > 1:
+            hrange, info = _matched_height_range(sources, aoi, hrange, config)
     if info["height_range_from"] != "rpc" and not (EARTH_HEIGHTS[0] <= hrange[0] and hrange[1] <= EARTH_HEIGHTS[1]):
         raise GeometryError(f"height range [{hrange[0]:g}, {hrange[1]:g}] m (from the {info['height_range_from']}) "
                             f"reaches beyond the Earth's surface heights [{EARTH_HEIGHTS[0]:g}, {EARTH_HEIGHTS[1]:g}] "

@@ -1,0 +1,75 @@
+"""The scene's height range from sparse matches when only the RPCs bound it."""
+
+import numpy as np
+import pytest
+import rasterio
+
+from satpipe.adjustment.height_prior import intersect_heights
+from satpipe.geometry.rpc import read_rpc
+from satpipe.io.raster import write_raster
+from satpipe.pipelines.crop import CropConfig, run_crop
+
+
+@pytest.fixture(scope="module")
+def hills(tmp_path_factory):
+    """A 256 px synthetic triplet over hills: its images (RPCs in the tags) and exact DSM."""
+    from satpipe.pipelines.synth import run_synth
+    from satpipe.synth.scene import SceneConfig
+
+    root = tmp_path_factory.mktemp("hills")
+    scene = run_synth(None, root / "scene", SceneConfig(preset="hills", seed=11, size=256))
+    images = [root / "scene" / "images" / f"{v.id}.tif" for v in scene.views]
+    with rasterio.open(root / "scene" / "gt" / "dsm.tif") as ds:
+        dsm = ds.read(1, masked=True)
+    return images, float(dsm.min()), float(dsm.max()), tuple(scene.height_range)
+
+
+def test_intersection_gives_back_the_heights_and_the_pointing_offset(hills):
+    images, _, _, (lo, hi) = hills
+    rpc_a, rpc_b = read_rpc(images[0]), read_rpc(images[1])
+    rng = np.random.default_rng(0)
+    pa = rng.uniform(20, 230, size=(200, 2))
+    h = rng.uniform(lo, hi, size=200)
+    lon, lat = rpc_a.localization(pa[:, 0], pa[:, 1], h)
+    pb = np.stack(rpc_b.projection(lon, lat, h), axis=-1) + [1.5, -0.7]  # a relative pointing error
+    got, across, m_per_px = intersect_heights(rpc_a, rpc_b, pa, pb, lo - 300.0, hi + 300.0)
+    shifted = np.abs(got - h)
+    # the shift moves a match along the epipolar curve too: by at most |shift| pixels of height
+    assert np.all(shifted <= 1.7 * m_per_px + 1e-3)
+    assert np.ptp(across) < 0.02 and 0.1 < abs(np.median(across)) < 1.7
+    pb_exact = pb - [1.5, -0.7]
+    got, across, _ = intersect_heights(rpc_a, rpc_b, pa, pb_exact, lo - 300.0, hi + 300.0)
+    assert np.max(np.abs(got - h)) < 0.01 and np.max(np.abs(across)) < 1e-3
+
+
+def test_crop_narrows_the_rpc_range_to_the_terrain(hills, tmp_path, caplog):
+    images, dsm_min, dsm_max, rpc_range = hills
+    with caplog.at_level("INFO"):
+        scene = run_crop(images, tmp_path / "s", CropConfig())
+    lo, hi = scene.height_range
+    info = scene.info["crop"]
+    assert info["height_range_from"] == "matches" and info["matches"] > 100, info
+    assert lo <= dsm_min and hi >= dsm_max, (scene.height_range, dsm_min, dsm_max)
+    assert rpc_range[0] <= lo and hi <= rpc_range[1] and hi - lo < rpc_range[1] - rpc_range[0]
+    assert "height range from" in caplog.text
+    off = run_crop(images, tmp_path / "off", CropConfig(heights_from_matches=False))
+    assert off.height_range == pytest.approx(rpc_range) and off.info["crop"]["height_range_from"] == "rpc"
+    given = run_crop(images, tmp_path / "given", CropConfig(height_range=(dsm_min, dsm_max)))
+    assert given.height_range == pytest.approx((dsm_min, dsm_max))
+
+
+def test_views_that_do_not_match_keep_the_rpc_range(hills, tmp_path, caplog):
+    images, _, _, rpc_range = hills
+    rng = np.random.default_rng(1)
+    noise = []
+    for i, path in enumerate(images):
+        with rasterio.open(path) as ds:
+            shape = (ds.height, ds.width)
+        out = tmp_path / f"noise{i}.tif"
+        write_raster(out, rng.integers(0, 4000, size=shape).astype(np.uint16), rpc=read_rpc(path))
+        noise.append(out)
+    with caplog.at_level("WARNING"):
+        scene = run_crop(noise, tmp_path / "s", CropConfig())
+    assert scene.height_range == pytest.approx(rpc_range)
+    assert scene.info["crop"]["height_range_from"] == "rpc"
+    assert "give no height range" in caplog.text
