@@ -304,6 +304,20 @@ def test_cli_run_from_images_with_a_window(root, tmp_path):
         assert np.isfinite(ds.read(1, masked=True).compressed()).all()
 
 
+def test_cli_run_from_images_alone(root, tmp_path):
+    """Images and nothing else: the AOI is the ground the views share, the height range where they match."""
+    images = [str(root / "scene" / "images" / f"v{i}.tif") for i in range(3)]
+    out = tmp_path / "images_only"
+    proc = subprocess.run([sys.executable, "-m", "satpipe.cli", "run", *images, "--weights", str(root / "w.pt"),
+                           "--out", str(out), "-q"], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    crop = json.loads((out / "crop" / "scene.json").read_text())
+    assert crop["info"]["crop"]["aoi_from"] == "overlap"
+    assert crop["info"]["crop"]["height_range_from"] == "matches", crop["info"]
+    with rasterio.open(out / "dsm.tif") as ds:
+        assert np.isfinite(ds.read(1, masked=True).compressed()).size > 0
+
+
 @pytest.mark.parametrize("name", ["pleiades", "zy3", "worldview"])
 def test_ready_made_configs_are_valid(name):
     """Every table of pipelines/<name>.toml builds its stage's config."""
