@@ -82,13 +82,29 @@ def _read(patch: ViewPatch, max_side: int) -> _Decimated:
                       w / shape[1], x0, y0)
 
 
-def _keypoints(view: _Decimated, max_keypoints: int) -> tuple[np.ndarray, np.ndarray]:
-    sift = cv2.SIFT_create(nfeatures=max_keypoints, contrastThreshold=0.02)
+def _keypoints(view: _Decimated, max_keypoints: int, tile: int = 768, margin: int = 32
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints and descriptors, detected tile by tile: OpenCV's SIFT doubles the image
+    first, and the scale space of a whole 2048-px view would take a gigabyte."""
+    h, w = view.image.shape
     mask = cv2.erode(view.valid, np.ones((9, 9), np.uint8))
-    kps, desc = sift.detectAndCompute(view.image, mask)
-    if desc is None or not kps:
+    n_tiles = math.ceil(h / tile) * math.ceil(w / tile)
+    sift = cv2.SIFT_create(nfeatures=max(1, max_keypoints // n_tiles), contrastThreshold=0.02)
+    xy_parts, desc_parts = [], []
+    for y0 in range(0, h, tile):
+        for x0 in range(0, w, tile):
+            ys = slice(max(0, y0 - margin), min(h, y0 + tile + margin))
+            xs = slice(max(0, x0 - margin), min(w, x0 + tile + margin))
+            kps, desc = sift.detectAndCompute(view.image[ys, xs], mask[ys, xs])
+            if desc is None or not kps:
+                continue
+            xy = np.array([k.pt for k in kps], dtype=np.float64) + [xs.start, ys.start]
+            core = (xy[:, 0] >= x0) & (xy[:, 0] < x0 + tile) & (xy[:, 1] >= y0) & (xy[:, 1] < y0 + tile)
+            xy_parts.append(xy[core])
+            desc_parts.append(desc[core].astype(np.float32))
+    if not xy_parts:
         return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
-    return np.array([k.pt for k in kps], dtype=np.float64), desc.astype(np.float32)
+    return np.concatenate(xy_parts), np.concatenate(desc_parts)
 
 
 def _mutual_matches(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
