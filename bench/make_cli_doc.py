@@ -148,7 +148,7 @@ EXAMPLES = [
             "satpipe rpc convert v0.RPB v0_with_rpc.tif --image example/images/v0.tif"),
     Example("crop", "Three views over a lon/lat box; the height range from their matches.",
             f"satpipe crop {VIEWS} {AOI} --out crop"),
-    Example("crop", "No AOI: the ground all three views share, over a known height range.",
+    Example("crop", "No AOI: the ground two of the views see, over a known height range.",
             f"satpipe crop {VIEWS} --height-range 1050 1300 --out crop-all"),
     Example("crop", "A pixel window of the first image, a known height range, a wider margin.",
             "satpipe crop example/images/v*.tif --window 64 64 128 128 --height-range 1050 1300 --margin 32 "

@@ -66,7 +66,7 @@ def cli(debug: bool, verbose: int, quiet: bool) -> None:
               help="TOML file with crop options (command-line flags win).")
 def crop_cmd(images, outdir, bbox, geojson, window, height_range, dem, dem_margin, margin, skip_missing,
              overwrite, tile, overlap, config_file) -> None:
-    """Crop views to an area of interest (default: the ground every view sees), updating their RPCs exactly."""
+    """Crop views to an area of interest (default: the ground two views see), updating their RPCs exactly."""
     from satpipe.config import load_config
     from satpipe.pipelines.crop import CropConfig, run_crop
 
@@ -381,7 +381,7 @@ def run_cmd(inputs, out, scene, bbox, window, height_range, truth, mask, weights
     """Run the whole pipeline (crop to evaluate) with on-disk caching.
 
     INPUTS is a CONFIG.toml (paths in it relative to its folder), and/or the images to crop
-    (to --bbox or --window; without either, to the ground every view sees). Relative paths
+    (to --bbox or --window; without either, to the ground two views see). Relative paths
     on the command line are relative to the working directory.
     """
     from satpipe.pipelines.run import load_run_config, plan_run, run_pipeline

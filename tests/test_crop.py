@@ -9,7 +9,7 @@ import rasterio
 
 from satpipe.cli import main
 from satpipe.errors import ConfigError, GeometryError, InputError
-from satpipe.geometry.footprint import bbox_ring, densify_ring
+from satpipe.geometry.footprint import bbox_ring, densify_ring, stereo_footprint
 from satpipe.geometry.rpc import RPCModel, read_rpc
 from satpipe.io import atomic
 from satpipe.io.raster import write_raster
@@ -291,7 +291,7 @@ def test_geojson_aoi(views, tmp_path):
         run_crop([views[0][0]], tmp_path / "y", CropConfig(geojson=str(tmp_path / "flat.geojson")))
 
 
-def test_no_aoi_crops_the_ground_every_view_sees(views, tmp_path, caplog):
+def test_no_aoi_crops_the_ground_two_views_see(views, tmp_path, caplog):
     hrange = (150.0, 250.0)
     mid = 0.5 * sum(hrange)
     with caplog.at_level("INFO"):
@@ -299,22 +299,38 @@ def test_no_aoi_crops_the_ground_every_view_sees(views, tmp_path, caplog):
     assert "no AOI given" in caplog.text and "covers only" not in caplog.text
     assert scene.info["crop"]["aoi_from"] == "overlap"
     ring = np.asarray(scene.aoi["coordinates"][0])
-    # every vertex of the AOI lies inside every source image at mid height, and on the edge of one
-    # of them: the AOI is the whole common ground, not a part of it
+    # every vertex of the AOI lies inside two source images at mid height and on the edge of one of
+    # them: the AOI reaches as far as stereo can, and no farther
+    inside = np.zeros(len(ring), dtype=int)
     on_edge = np.zeros(len(ring), dtype=bool)
     for _, rpc, _ in views:
         col, row = rpc.projection(ring[:, 0], ring[:, 1], mid)
         col, row = col + 0.5, row + 0.5  # pixel centres are integers: the image spans -0.5 .. size - 0.5
-        assert np.all((col > -1e-6) & (col < 600 + 1e-6) & (row > -1e-6) & (row < 500 + 1e-6))
+        inside += (col > -1e-6) & (col < 600 + 1e-6) & (row > -1e-6) & (row < 500 + 1e-6)
         on_edge |= np.isclose(col, 0, atol=1e-6) | np.isclose(col, 600, atol=1e-6)
         on_edge |= np.isclose(row, 0, atol=1e-6) | np.isclose(row, 500, atol=1e-6)
-    assert on_edge.all()
+    assert np.all(inside >= 2) and on_edge.all(), (inside, on_edge)
     # each view's crop covers the AOI at every height of the range, clipped to the image
     for view in scene.views:
         x0, y0, w, h = view.extra["window"]
         assert w > 500 and h > 400 and x0 >= 0 and y0 >= 0 and x0 + w <= 600 and y0 + h <= 500
     assert cli("crop", *[p for p, _, _ in views], "--out", tmp_path / "c", "--height-range", 150, 250) == 0
     assert load_scene(tmp_path / "c").view_ids == ["view0", "view1", "view2"]
+
+
+def test_stereo_footprint_is_the_hull_of_the_pairs_common_ground():
+    # three unit-square-like views side by side: 0 and 1 overlap, 1 and 2 overlap, 0 and 2 do not
+    rpcs = [affine_rpc(600, 500, shift=(dx, 0)) for dx in (0, 400, 800)]
+    ring, lonely = stereo_footprint([(r, 600, 500) for r in rpcs], H0)
+    assert lonely == []
+    col, row = rpcs[0].projection(*np.asarray(ring)[:, :2].T, H0)
+    # a view shifted by dx images view 0's columns -dx .. 600 - dx; in view 0's pixels the common
+    # ground of 0 and 1 is -0.5 .. 199.5, that of 1 and 2 is -400.5 .. -200.5, the hull spans both
+    assert np.min(col) == pytest.approx(-400.5, abs=1e-6) and np.max(col) == pytest.approx(199.5, abs=1e-6)
+    assert np.min(row) == pytest.approx(-0.5, abs=1e-6) and np.max(row) == pytest.approx(499.5, abs=1e-6)
+    far = affine_rpc(600, 500, shift=(5000, 0))
+    ring, lonely = stereo_footprint([(rpcs[0], 600, 500), (far, 600, 500)], H0)
+    assert ring == [] and lonely == [0, 1]
 
 
 def test_no_aoi_with_a_view_that_shares_no_ground(views, tmp_path, capsys):
@@ -324,7 +340,7 @@ def test_no_aoi_with_a_view_that_shares_no_ground(views, tmp_path, capsys):
     args = ["crop", *images, "--out", tmp_path / "s", "--height-range", 150, 250]
     assert cli(*args) == 1
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "far.tif" in err and "shares no ground" in err, err
+    assert len(err.splitlines()) == 1 and "far.tif" in err and "shares no ground with any other" in err, err
     assert not (tmp_path / "s" / "scene.json").exists()
     assert cli(*args, "--skip-missing") == 0
     assert load_scene(tmp_path / "s").view_ids == ["view0", "view1"]

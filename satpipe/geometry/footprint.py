@@ -198,28 +198,47 @@ def overlap_fraction(ring_a, ring_b, *, lonlat: bool = True) -> float:
     return abs(polygon_area(inter)) / area_a if inter else 0.0
 
 
-def common_footprint(views, alt: float) -> tuple[list[tuple[float, float]], list[int]]:
-    """The ground every view sees at height `alt`: the first view's footprint cut by the others'.
+def convex_hull(points) -> list[tuple[float, float]]:
+    """Convex hull of (N, 2) points (Andrew's monotone chain): a closed counter-clockwise ring."""
+    pts = sorted(set(map(tuple, np.asarray(points, dtype=np.float64).reshape(-1, 2).tolist())))
+    if len(pts) < 3:
+        return []
 
-    views: (rpc, width, height) per view. Returns the closed lon/lat ring and the indices of
-    the views whose footprint shares no ground with the first one's (left out of the cut).
-    Footprints are taken by their four corners, so each is convex and the cut exact (the cut
-    is affine-invariant, so lon/lat degrees serve as well as metres).
+    def cross(o, a, b) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    def half(seq) -> list:
+        chain: list = []
+        for p in seq:
+            while len(chain) >= 2 and cross(chain[-2], chain[-1], p) <= 0:
+                chain.pop()
+            chain.append(p)
+        return chain[:-1]
+
+    hull = half(pts) + half(pts[::-1])
+    return _closed(np.array(hull)) if len(hull) >= 3 else []
+
+
+def stereo_footprint(views, alt: float) -> tuple[list[tuple[float, float]], list[int]]:
+    """The ground at least two views see at height `alt`, as one convex ring.
+
+    views: (rpc, width, height) per view. The ring is the convex hull of every pair's common
+    ground (the two footprints cut by each other; footprints by their four corners, so
+    convex and the cut exact). Also returns the indices of the views that share ground with
+    no other view; the ring is [] when no two views share any.
     """
-    rpc0, w0, h0 = views[0]
-    first = footprint(rpc0, w0, h0, alt)
-    ring = first
-    apart: list[int] = []
-    for i, (rpc, width, height) in enumerate(views[1:], start=1):
-        other = footprint(rpc, width, height, alt)
-        if overlap_fraction(first, other) == 0.0:
-            apart.append(i)
-            continue
-        ring = clip_polygon(ring, other)
-        if not ring:
-            raise GeometryError("the views share no common ground: each overlaps the first view, "
-                                "but not all of them the same part of it")
-    return ring, apart
+    rings = [footprint(rpc, width, height, alt) for rpc, width, height in views]
+    shared = [False] * len(rings)
+    corners = []
+    for i in range(len(rings)):
+        for j in range(i + 1, len(rings)):
+            common = clip_polygon(rings[i], rings[j])
+            if common:
+                shared[i] = shared[j] = True
+                corners.extend(common)
+    if len(rings) == 1:
+        return rings[0], []
+    return (convex_hull(corners) if corners else []), [i for i, ok in enumerate(shared) if not ok]
 
 
 def bbox_ring(min_lon: float, min_lat: float, max_lon: float, max_lat: float) -> list[tuple[float, float]]:

@@ -3,11 +3,11 @@
 For each view, the image window covering the AOI at every height of the scene's height
 range (plus a margin) is read block by block (memory does not grow with the image) and
 written to `images/<id>.tif` with the cropped RPC in its tags, plus `images/<id>.rpc`.
-`scene.json` comes last. Without an AOI the scene is the ground every view sees (the first
-view's footprint cut by the others', at the middle of the height range); without a height
-range or a DEM, the range is where the views' sparse matches meet
-(satpipe.adjustment.height_prior). With `tile`, the AOI (in the first view's pixel grid) is
-cut into overlapping tiles, one scene folder each, indexed by `tiles.json`.
+`scene.json` comes last. Without an AOI the scene is the ground two views or more see (at
+the middle of the height range); without a height range or a DEM, the range is where the
+views' sparse matches meet (satpipe.adjustment.height_prior). With `tile`, the AOI (in the
+first view's pixel grid) is cut into overlapping tiles, one scene folder each, indexed by
+`tiles.json`.
 """
 
 from __future__ import annotations
@@ -35,12 +35,12 @@ from satpipe.geometry.angles import ground_sampling_distance, incidence_angles
 from satpipe.geometry.footprint import (
     Window,
     bbox_ring,
-    common_footprint,
     densify_ring,
     footprint,
     image_window,
     polygon_area,
     ring_bounds,
+    stereo_footprint,
     view_window,
     window_footprint,
     window_intersection,
@@ -61,7 +61,7 @@ EARTH_HEIGHTS = (-1000.0, 10000.0)
 @dataclass
 class CropConfig:
     """Options of `satpipe crop`; at most one of bbox, geojson, window gives the AOI (none: the
-    ground every view sees)."""
+    ground two views or more see)."""
 
     bbox: tuple[float, float, float, float] | None = None  # min_lon, min_lat, max_lon, max_lat
     geojson: str | None = None  # a GeoJSON file holding one lon/lat polygon
@@ -283,20 +283,26 @@ def build_aoi(config: CropConfig) -> AreaOfInterest | None:
     return AreaOfInterest(ref_window=(x, y, w, h), source="window")
 
 
-def overlap_aoi(sources: Sequence[SourceView], hrange: tuple[float, float], skip_missing: bool) -> AreaOfInterest:
-    """No AOI given: the ground every view sees at the middle of the height range."""
+def overlap_aoi(sources: list[SourceView], hrange: tuple[float, float], skip_missing: bool) -> AreaOfInterest:
+    """No AOI given: the ground at least two views see at the middle of the height range.
+
+    A view that shares ground with no other is an error, or with `skip_missing` dropped
+    from `sources` (in place).
+    """
     alt = 0.5 * (hrange[0] + hrange[1])
-    try:
-        ring, apart = common_footprint([(s.rpc, s.width, s.height) for s in sources], alt)
-    except GeometryError as exc:
-        raise GeometryError(f"{exc.problem} (give an AOI: --bbox, --geojson or --window)",
-                            sources[0].path) from None
-    if apart and not skip_missing:
-        other = sources[apart[0]]
-        raise GeometryError(f"view {other.id!r} shares no ground with the first view {sources[0].id!r} "
-                            f"at {alt:.0f} m (use --skip-missing to drop it, or give an AOI)", other.path)
+    ring, lonely = stereo_footprint([(s.rpc, s.width, s.height) for s in sources], alt)
+    if lonely and not skip_missing:
+        other = sources[lonely[0]]
+        raise GeometryError(f"view {other.id!r} shares no ground with any other view at {alt:.0f} m "
+                            "(use --skip-missing to drop it, or give an AOI)", other.path)
+    for i in reversed(lonely):
+        log.warning("view %r shares no ground with any other view; skipped", sources[i].id)
+        del sources[i]
+    if not ring:
+        raise GeometryError(f"no two views share any ground at {alt:.0f} m: do the images cover the same place?",
+                            sources[0].path if sources else None)
     lon0, lat0, lon1, lat1 = ring_bounds(ring)
-    log.info("no AOI given: the ground the views share, lon %.5f..%.5f, lat %.5f..%.5f", lon0, lon1, lat0, lat1)
+    log.info("no AOI given: the ground two views or more see, lon %.5f..%.5f, lat %.5f..%.5f", lon0, lon1, lat0, lat1)
     return AreaOfInterest(ring=_check_ring(ring, sources[0].path), source="overlap")
 
 
