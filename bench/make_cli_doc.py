@@ -196,6 +196,8 @@ EXAMPLES = [
             "--out evaluate-visible"),
     Example("run", "Crop to evaluate in one command, each stage in its own folder under `run/`.",
             f"satpipe run {VIEWS} {AOI} --truth {TRUTH} --out run"),
+    Example("run", "The images alone: the AOI is the ground two views see, the height range where their "
+            "matches meet.", f"satpipe run {VIEWS} --out run-images"),
     Example("run", "What a rerun would do: every stage cached.", "satpipe run run/config.toml --dry-run"),
     Example("run", "Recompute fuse-dsm and evaluate; print only the DSM's path.",
             "satpipe run run/config.toml --force fuse-dsm -q"),

@@ -327,15 +327,17 @@ class _RunProgress:
             self._progress.update(self._current, description=f"  {stage.name} ({unit})", total=total, completed=done)
 
 
-def _set_verbosity(verbose: int, quiet: bool) -> None:
-    """-v/-q given after the command: the same meaning as before it."""
+def _set_verbosity(verbose: int, quiet: bool) -> bool:
+    """-v/-q given after the command: the same meaning as before it. Whether either -q was given."""
+    quiet_before = bool(click.get_current_context().find_root().params.get("quiet"))
     if not verbose and not quiet:
-        return
+        return quiet_before
     level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose, 2)]
     root = logging.getLogger()
     root.setLevel(level)
     for handler in root.handlers:
         handler.setLevel(level)
+    return quiet or quiet_before
 
 
 def _show_progress(quiet: bool) -> bool:
@@ -366,7 +368,10 @@ _STAGE_NAMES = ["crop", "adjust", "select-views", "infer", "fuse-dsm", "evaluate
 @click.option("--scene", type=click.Path(file_okay=False), help="Start from an existing scene folder (no crop).")
 @click.option("--bbox", nargs=4, type=float, help="Crop AOI: MINLON MINLAT MAXLON MAXLAT.")
 @click.option("--window", nargs=4, type=int, help="Crop AOI: X Y W H in the first image's pixels.")
+@click.option("--geojson", type=click.Path(dir_okay=False), help="Crop AOI: a GeoJSON polygon file.")
 @click.option("--height-range", nargs=2, type=float, help="Crop height range MIN MAX (metres).")
+@click.option("--dem", type=click.Path(dir_okay=False),
+              help="Crop height range from this DEM (GeoTIFF, ellipsoidal heights) over the AOI.")
 @click.option("--truth", type=click.Path(dir_okay=False), help="Truth DSM: evaluate the result against it.")
 @click.option("--mask", type=click.Path(dir_okay=False), help="Evaluate only where this raster is non-zero.")
 @click.option("--weights", type=click.Path(dir_okay=False), help="Network weights (default: the shipped ones).")
@@ -376,22 +381,23 @@ _STAGE_NAMES = ["crop", "adjust", "select-views", "infer", "fuse-dsm", "evaluate
 @click.option("--dry-run", is_flag=True, help="Print the plan (stages, cache hits, outputs) and stop.")
 @click.option("-v", "--verbose", count=True, help="More log output on stderr (-vv for debug).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars or tables: errors and the DSM path only.")
-def run_cmd(inputs, out, scene, bbox, window, height_range, truth, mask, weights, skip, scheduler, force,
-            dry_run, verbose, quiet) -> None:
+def run_cmd(inputs, out, scene, bbox, window, geojson, height_range, dem, truth, mask, weights, skip, scheduler,
+            force, dry_run, verbose, quiet) -> None:
     """Run the whole pipeline (crop to evaluate) with on-disk caching.
 
     INPUTS is a CONFIG.toml (paths in it relative to its folder), and/or the images to crop
-    (to --bbox or --window; without either, to the ground two views see). Relative paths
-    on the command line are relative to the working directory.
+    (to --bbox, --window or --geojson; without one, to the ground two views see). Relative
+    paths on the command line are relative to the working directory.
     """
     from satpipe.pipelines.run import load_run_config, plan_run, run_pipeline
 
-    _set_verbosity(verbose, quiet)
+    quiet = _set_verbosity(verbose, quiet)
     inputs = list(inputs)
     config_file = inputs.pop(0) if inputs and inputs[0].endswith(".toml") else None
     config = load_run_config(config_file, {"scene": scene, "truth": truth, "mask": mask, "scheduler": scheduler,
                                            "out": out, "images": inputs, "skip": list(skip)},
-                             {"bbox": bbox, "window": window, "height_range": height_range})
+                             {"bbox": bbox, "window": window, "geojson": geojson, "height_range": height_range,
+                              "dem": dem})
     if weights:
         from pathlib import Path
 
@@ -528,7 +534,7 @@ def demo_cmd(out, real, data, scheduler, weights, size, verbose, quiet) -> None:
 
     from satpipe.pipelines.demo import DemoConfig, run_demo
 
-    _set_verbosity(verbose, quiet)
+    quiet = _set_verbosity(verbose, quiet)
     config = DemoConfig(scheduler=scheduler, weights=weights)
     if size is not None:
         config = dataclasses.replace(config, size=size)

@@ -239,6 +239,11 @@ def test_paths_in_a_file_are_relative_to_it_and_on_the_command_line_to_the_cwd(t
     run = load_run_config("conf/a.toml", {"truth": "other.tif", "out": "r"}, {"bbox": (1, 2, 3, 4)})
     assert run.truth == str(tmp_path / "other.tif") and run.out == str(tmp_path / "r")
     assert run.crop["bbox"] == [1, 2, 3, 4] and "window" not in run.crop  # a command-line AOI replaces the file's
+    run = load_run_config("conf/a.toml", {}, {"geojson": "aoi.geojson", "height_range": (10.0, 20.0)})
+    assert run.crop["geojson"] == str(tmp_path / "aoi.geojson") and "window" not in run.crop
+    assert run.crop["height_range"] == [10.0, 20.0] and "dem" not in run.crop  # and so does a height source
+    run = load_run_config("conf/a.toml", {}, {"dem": "other_dem.tif"})
+    assert run.crop["dem"] == str(tmp_path / "other_dem.tif") and run.crop["window"] == [0, 0, 10, 10]
     run = load_run_config("conf/a.toml", {"scene": "s"})  # so does a starting point
     assert run.scene == str(tmp_path / "s") and run.images == []
 
@@ -308,9 +313,10 @@ def test_cli_run_from_images_alone(root, tmp_path):
     """Images and nothing else: the AOI is the ground the views share, the height range where they match."""
     images = [str(root / "scene" / "images" / f"v{i}.tif") for i in range(3)]
     out = tmp_path / "images_only"
-    proc = subprocess.run([sys.executable, "-m", "satpipe.cli", "run", *images, "--weights", str(root / "w.pt"),
-                           "--out", str(out), "-q"], capture_output=True, text=True, cwd=REPO, timeout=300)
+    proc = subprocess.run([sys.executable, "-m", "satpipe.cli", "-q", "run", *images, "--weights", str(root / "w.pt"),
+                           "--out", str(out)], capture_output=True, text=True, cwd=REPO, timeout=300)
     assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == f"DSM: {out / 'dsm.tif'}"  # -q before the command: as after it
     crop = json.loads((out / "crop" / "scene.json").read_text())
     assert crop["info"]["crop"]["aoi_from"] == "overlap"
     assert crop["info"]["crop"]["height_range_from"] == "matches", crop["info"]

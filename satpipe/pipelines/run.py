@@ -48,6 +48,8 @@ PATH_KEYS = {"crop": ("geojson", "dem"), "infer": ("weights", "pairs"),
              "fuse_dsm": ("heights_dir", "confidence_dir")}
 #: crop keys that give the area of interest (one of them)
 AOI_KEYS = {"bbox", "geojson", "window"}
+#: crop keys that give the height range (one of them)
+HEIGHT_KEYS = {"height_range", "dem"}
 #: the run's own keys that name files or folders
 _RUN_PATHS = ("out", "scene", "truth", "mask")
 #: torch threads of each inference task unless the infer table says otherwise (see docs/pipeline.md)
@@ -124,11 +126,12 @@ def load_run_config(source: str | os.PathLike | None = None, overrides: dict[str
         run = dataclasses.replace(run, scene=None)
     if given:
         run = from_dict(RunConfig, {**to_dict(run), **given})
-    crop_given = {k: list(v) for k, v in (crop_overrides or {}).items() if v}
+    crop_given = {k: v if isinstance(v, str) else list(v) for k, v in (crop_overrides or {}).items() if v}
     if crop_given:
         crop = dict(run.crop)
-        if AOI_KEYS & set(crop_given):  # an AOI on the command line replaces the file's
-            crop = {k: v for k, v in crop.items() if k not in AOI_KEYS}
+        for keys in (AOI_KEYS, HEIGHT_KEYS):  # an AOI or height source on the command line replaces the file's
+            if keys & set(crop_given):
+                crop = {k: v for k, v in crop.items() if k not in keys}
         run.crop = {**crop, **crop_given}
     if run.out is None:
         run.out = str(Path("runs") / Path(source).stem) if source is not None else "run"
