@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import rasterio
 
-from satpipe.adjustment.height_prior import intersect_heights
+from satpipe.adjustment.height_prior import ViewPatch, intersect_heights, matched_height_range
 from satpipe.geometry.rpc import read_rpc
 from satpipe.io.raster import write_raster
 from satpipe.pipelines.crop import CropConfig, run_crop
@@ -56,6 +56,16 @@ def test_crop_narrows_the_rpc_range_to_the_terrain(hills, tmp_path, caplog):
     assert off.height_range == pytest.approx(rpc_range) and off.info["crop"]["height_range_from"] == "rpc"
     given = run_crop(images, tmp_path / "given", CropConfig(height_range=(dsm_min, dsm_max)))
     assert given.height_range == pytest.approx((dsm_min, dsm_max))
+
+
+def test_decimated_views_give_the_same_range(hills):
+    """Views larger than max_side are read decimated; the keypoints come back in full-resolution pixels."""
+    images, dsm_min, dsm_max, rpc_range = hills
+    patches = [ViewPatch(p, read_rpc(p), (0, 0, 256, 256)) for p in images]
+    full = matched_height_range(patches[0], patches[1:], rpc_range)
+    half = matched_height_range(patches[0], patches[1:], rpc_range, max_side=128)
+    assert half is not None and half.low <= dsm_min and half.high >= dsm_max
+    assert abs(half.median - full.median) < 5.0, (half, full)
 
 
 def test_views_that_do_not_match_keep_the_rpc_range(hills, tmp_path, caplog):

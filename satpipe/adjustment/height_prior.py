@@ -58,13 +58,17 @@ class HeightEstimate:
 class _Decimated:
     image: np.ndarray  # (h, w) uint8
     valid: np.ndarray  # (h, w) uint8
-    factor: float  # full-resolution pixels per decimated pixel
+    scale: tuple[float, float]  # full-resolution pixels per decimated pixel along (x, y)
     x0: int
     y0: int
 
+    @property
+    def factor(self) -> float:
+        return max(self.scale)
+
     def to_full(self, xy: np.ndarray) -> np.ndarray:
         """(N, 2) decimated pixel centres -> (N, 2) full-resolution image (col, row)."""
-        return (xy + 0.5) * self.factor - 0.5 + [self.x0, self.y0]
+        return (xy + 0.5) * np.asarray(self.scale) - 0.5 + [self.x0, self.y0]
 
 
 def _read(patch: ViewPatch, max_side: int) -> _Decimated:
@@ -77,9 +81,8 @@ def _read(patch: ViewPatch, max_side: int) -> _Decimated:
                                            resampling=Resampling.average)
         except (OSError, ValueError) as exc:
             raise InputError(f"pixels could not be read ({exc})", patch.path) from None
-    # the factor actually applied on each axis (rounding) is w / shape[1]; the two differ by < 1 px
     return _Decimated(to_uint8(np.where(valid, values, np.nan), (1.0, 99.0)), valid.astype(np.uint8),
-                      w / shape[1], x0, y0)
+                      (w / shape[1], h / shape[0]), x0, y0)
 
 
 def _keypoints(view: _Decimated, max_keypoints: int, tile: int = 768, margin: int = 32
