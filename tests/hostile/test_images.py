@@ -100,6 +100,14 @@ def test_corrupt_block_in_crop(capsys, tmp_path, views):
     assert_no_result(out)
 
 
+def test_corrupt_block_in_crop_without_aoi_or_heights(capsys, tmp_path, views):
+    """The height range from matches reads the pixels first: the same one error line."""
+    bad = corrupt_block(views[1], tmp_path / "v1.tif")
+    out = tmp_path / "out"
+    assert_fails(run_cli(capsys, "crop", views[0], bad, "--out", out), 1, "v1.tif", "could not be read")
+    assert_no_result(out)
+
+
 def test_corrupt_block_in_infer(capsys, tmp_path, scene_copy, tiny_weights):
     corrupt_block(scene_copy / "images" / "v1.tif", tmp_path / "v1.tif")
     shutil.move(tmp_path / "v1.tif", scene_copy / "images" / "v1.tif")
