@@ -9,9 +9,10 @@ other one (views read decimated to at most `max_side` pixels), matched by descri
 (Lowe's ratio test, mutual best), each match intersected through the RPCs (the height along
 the first view's ray at which the other view sees its keypoint) and kept when its offset
 across the epipolar curve is the pair's common one (the relative pointing error). The
-matched heights' 0.5-99.5 % range, widened by half its span (keypoints are sparse in valley
-bottoms and on dark or smooth ground, so the lowest and highest ground is rarely matched),
-is the scene's.
+matched heights' 0.5-99.5 % range, widened on each side by its span and at least 50 m, is
+the scene's: keypoints are sparse on the extremes (a narrow gorge's floor is hidden from the
+tilted views, roofs are smooth), and a range too wide costs little (inference's coarse pass
+narrows each tile's), one too narrow loses the terrain outside it.
 """
 
 from __future__ import annotations
@@ -161,11 +162,11 @@ def intersect_heights(rpc_a, rpc_b, pa: np.ndarray, pb: np.ndarray, h_lo: float,
 
 def matched_height_range(first: ViewPatch, others: list[ViewPatch], rpc_range: tuple[float, float], *,
                          max_side: int = 2048, max_keypoints: int = 8000, ratio: float = 0.8,
-                         min_matches: int = 20, margin_m: float = 20.0) -> HeightEstimate | None:
+                         min_matches: int = 20, margin_m: float = 50.0) -> HeightEstimate | None:
     """The heights the first view's matches with the others meet at; None when too few agree.
 
-    The margin added on each side is the largest of `margin_m`, half the 0.5-99.5 % span,
-    and four decimated pixels of parallax in height.
+    The margin added on each side is the largest of `margin_m`, the 0.5-99.5 % span, and
+    four decimated pixels of parallax in height.
     """
     lo_rpc, hi_rpc = rpc_range
     view_a = _read(first, max_side)
@@ -198,7 +199,7 @@ def matched_height_range(first: ViewPatch, others: list[ViewPatch], rpc_range: t
         return None
     h = np.concatenate(heights)
     p_lo, p50, p_hi = np.percentile(h, [0.5, 50.0, 99.5])
-    margin = max(margin_m, 0.5 * (p_hi - p_lo), 4.0 * max(precision))
+    margin = max(margin_m, p_hi - p_lo, 4.0 * max(precision))
     low, high = max(lo_rpc, p_lo - margin), min(hi_rpc, p_hi + margin)
     if not (math.isfinite(low) and math.isfinite(high) and low < high):
         return None
