@@ -58,6 +58,26 @@ def test_crop_narrows_the_rpc_range_to_the_terrain(hills, tmp_path, caplog):
     assert given.height_range == pytest.approx((dsm_min, dsm_max))
 
 
+@pytest.mark.parametrize("config", [
+    dict(preset="valley", seed=8103, gsd=2.3, camera="trilinear"),  # a gorge 15 px wide, 80 m deep
+    dict(preset="urban", seed=8400, gsd=0.5, camera="agile"),  # roofs up to 45 m above the streets
+], ids=["gorge", "town"])
+def test_the_range_holds_gorge_floors_and_roofs(config, tmp_path):
+    """Matches are sparse on a gorge's floor and on roofs; the range must still hold them (with a
+    margin of half the matches' span it stopped above this gorge's floor)."""
+    from satpipe.pipelines.synth import run_synth
+    from satpipe.synth.scene import SceneConfig
+
+    scene = run_synth(None, tmp_path / "scene", SceneConfig(size=512, views=3, **config))
+    images = [tmp_path / "scene" / "images" / f"{v.id}.tif" for v in scene.views]
+    with rasterio.open(tmp_path / "scene" / "gt" / "dsm.tif") as ds:
+        dsm = ds.read(1, masked=True)
+    patches = [ViewPatch(p, read_rpc(p), (0, 0, 512, 512)) for p in images]
+    estimate = matched_height_range(patches[0], patches[1:], (-500.0, 5000.0))
+    assert estimate is not None and estimate.low <= float(dsm.min()) and estimate.high >= float(dsm.max()), \
+        (estimate, float(dsm.min()), float(dsm.max()))
+
+
 def test_decimated_views_give_the_same_range(hills):
     """Views larger than max_side are read decimated; the keypoints come back in full-resolution pixels."""
     images, dsm_min, dsm_max, rpc_range = hills
