@@ -320,17 +320,17 @@ def _matched_height_range(sources: Sequence[SourceView], aoi: AreaOfInterest | N
         wanted = image_window(first.rpc, aoi.ring, lo, hi, config.margin)
     window = window_intersection(wanted, first.width, first.height)
     others = []
-    for src in sources[1:] if window is not None else []:
-        seen = window_intersection(view_window(first.rpc, window, src.rpc, lo, hi, config.margin),
-                                   src.width, src.height)
-        if seen is not None:
-            others.append(ViewPatch(src.path, src.rpc, seen))
+    if window is not None:
+        for src in sources[1:]:
+            seen = window_intersection(view_window(first.rpc, window, src.rpc, lo, hi, config.margin),
+                                       src.width, src.height)
+            if seen is not None:
+                others.append(ViewPatch(src.path, src.rpc, seen))
     estimate = matched_height_range(ViewPatch(first.path, first.rpc, window), others, rpc_range) if others else None
-    fallback = {"height_range_from": "rpc"}
     if estimate is None:
         log.warning("the views' matches give no height range: searching the RPCs' whole range [%.0f, %.0f] m "
                     "(give --height-range or --dem)", lo, hi)
-        return rpc_range, fallback
+        return rpc_range, {"height_range_from": "rpc"}
     log.info("height range from %d matches: [%.1f, %.1f] m (median %.1f m; the RPCs allow [%.0f, %.0f] m)",
              estimate.matches, estimate.low, estimate.high, estimate.median, lo, hi)
     return (estimate.low, estimate.high), {"height_range_from": "matches", "matches": estimate.matches,
@@ -618,7 +618,8 @@ def run_crop(inputs: Sequence[str | Path], outdir: str | Path, config: CropConfi
         info = {"height_range_from": "rpc"}
         if config.heights_from_matches and len(sources) > 1:
             hrange, info = _matched_height_range(sources, aoi, hrange, config)
-    if info["height_range_from"] != "rpc" and not (EARTH_HEIGHTS[0] <= hrange[0] and hrange[1] <= EARTH_HEIGHTS[1]):
+    on_earth = EARTH_HEIGHTS[0] <= hrange[0] and hrange[1] <= EARTH_HEIGHTS[1]
+    if info["height_range_from"] in ("user", "dem") and not on_earth:
         raise GeometryError(f"height range [{hrange[0]:g}, {hrange[1]:g}] m (from the {info['height_range_from']}) "
                             f"reaches beyond the Earth's surface heights [{EARTH_HEIGHTS[0]:g}, {EARTH_HEIGHTS[1]:g}] "
                             "m (ellipsoidal): a unit (feet?) or typing error", config.dem)
