@@ -316,6 +316,9 @@ def test_no_aoi_crops_the_ground_two_views_see(views, tmp_path, caplog):
         assert w > 500 and h > 400 and x0 >= 0 and y0 >= 0 and x0 + w <= 600 and y0 + h <= 500
     assert cli("crop", *[p for p, _, _ in views], "--out", tmp_path / "c", "--height-range", 150, 250) == 0
     assert load_scene(tmp_path / "c").view_ids == ["view0", "view1", "view2"]
+    caplog.clear()
+    tiles = run_crop([p for p, _, _ in views], tmp_path / "t", CropConfig(height_range=hrange, tile=300, overlap=16))
+    assert len(tiles) > 1 and "covers only" not in caplog.text  # tiles of the common ground: cut by design
 
 
 def test_stereo_footprint_is_the_hull_of_the_pairs_common_ground():

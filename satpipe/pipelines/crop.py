@@ -478,7 +478,8 @@ def _plan_windows(sources: Sequence[SourceView], aoi: AreaOfInterest, hrange: tu
                 continue
             raise GeometryError(f"the AOI lies outside view {src.id!r} (use --skip-missing to drop it)", src.path)
         coverage = (clipped[2] * clipped[3]) / (wanted[2] * wanted[3])
-        if coverage < 1.0 and aoi.source != "overlap":  # the views' common ground is cut to them by design
+        by_design = "overlap" in (aoi.source, aoi.extra.get("aoi_of_region"))  # the views' ground, cut to them
+        if coverage < 1.0 and not by_design:
             log.warning("view %r covers only %.1f%% of the AOI window (%dx%d of %dx%d px)", src.id,
                         math.floor(1000 * coverage) / 10, clipped[2], clipped[3], wanted[2], wanted[3])
         planned.append(_Planned(src, clipped, coverage))
@@ -578,7 +579,8 @@ def _tiled(sources: list[SourceView], aoi: AreaOfInterest, hrange, outdir: Path,
     scenes, index = [], []
     for r, c, win in tile_grid(region, config.tile, config.overlap):
         name = f"tile_{r}_{c}"
-        tile_aoi = AreaOfInterest(ref_window=win, source="tile", extra={"tile": [r, c], "region": list(region)})
+        tile_aoi = AreaOfInterest(ref_window=win, source="tile",
+                                  extra={"tile": [r, c], "region": list(region), "aoi_of_region": aoi.source})
         scenes.append(crop_scene(sources, tile_aoi, hrange, outdir / name, config, info))
         index.append({"id": name, "row": r, "col": c, "window": list(win), "scene": f"{name}/{SCENE_FILE}"})
     save_config(config, outdir / "config.toml")
