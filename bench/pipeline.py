@@ -3,6 +3,7 @@ and the speed-up of a local Dask cluster.
 
     .venv/bin/python bench/pipeline.py                      # Pléiades + synthetic 256 and 512 px
     .venv/bin/python bench/pipeline.py --scaling --size 512 # serial, local:1, local:2 on one scene
+    .venv/bin/python bench/pipeline.py --upsample 2         # Pléiades with and without [infer] upsample
 
 Every run is a fresh `python -m satpipe.cli run` process into an empty folder (nothing
 cached); wall time is measured around it (interpreter start included), peak RSS is the
@@ -115,6 +116,39 @@ def bench_pleiades(out: Path, weights: str | None, scheduler: str) -> None:
     print("Stage peak RSS (MiB): " + ", ".join(f"{k} {v:.0f}" for k, v in stage_peaks(run_dir).items()) + "\n")
 
 
+def bench_upsample(out: Path, weights: str | None, factor: int) -> None:
+    """The Pléiades run as configured and with `[infer] upsample = factor`, side by side."""
+    import tomllib
+
+    import tomli_w
+
+    from satpipe.pipelines.demo import find_real_data
+
+    find_real_data(REPO.parent / "shared" / "data" / "pleiades_s2p")
+    base = REPO / "pipelines" / "pleiades.toml"
+    config = tomllib.loads(base.read_text())
+    config["images"] = [str((base.parent / p).resolve()) for p in config["images"]]
+    config["truth"] = str((base.parent / config["truth"]).resolve())
+    config.setdefault("infer", {})["upsample"] = factor
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "pleiades_upsample.toml").write_text(tomli_w.dumps(config))
+    print(f"## Pléiades triplet, S2P's ROI: `[infer] upsample = {factor}` against the default\n")
+    print("| run | wall (s) | infer (s) | peak RSS, all processes (MB) | within 1 m of S2P (%) | median abs(Δ) (m) "
+          "| completeness (%) |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    rows = []
+    for name, cfg in (("default", base), (f"upsample = {factor}", out / "pleiades_upsample.toml")):
+        run_dir = out / f"pleiades_{name.replace(' = ', '')}"
+        shutil.rmtree(run_dir, ignore_errors=True)
+        args = ["run", str(cfg), "--out", str(run_dir)] + (["--weights", weights] if weights else [])
+        m = measured_run(args)
+        metrics = json.loads((run_dir / "evaluate" / "metrics.json").read_text())["rows"][0]
+        rows.append(m["wall_s"])
+        print(f"| {name} | {m['wall_s']:.1f} | {stage_times(run_dir)['infer']:.1f} | {m['tree_peak_mb']:.0f} | "
+              f"{metrics['le_1.0']:.2f} | {metrics['median']:.3f} | {metrics['completeness']:.2f} |")
+    print(f"\nwall time ratio: {rows[1] / rows[0]:.2f}\n")
+
+
 def _synth_scene(out: Path, size: int) -> Path:
     from satpipe.pipelines.synth import run_synth
     from satpipe.synth.scene import SceneConfig
@@ -189,6 +223,8 @@ def main() -> None:
     parser.add_argument("--scaling", action="store_true", help="only the Dask speed-up curve")
     parser.add_argument("--size", type=int, default=512, help="scene size of the speed-up curve")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="local cluster sizes")
+    parser.add_argument("--upsample", type=int, default=0, metavar="N",
+                        help="only the Pléiades run with and without [infer] upsample = N")
     parser.add_argument("--out", default=str(REPO / "bench" / "out" / "pipeline"))
     args = parser.parse_args()
     from satpipe.mvs.weights_file import default_weights_path
@@ -207,6 +243,9 @@ def main() -> None:
           f"torch threads per inference task: 1; load average {os.getloadavg()[0]:.1f}\n")
     if args.scaling:
         bench_scaling(out, args.size, weights, args.workers)
+        return
+    if args.upsample:
+        bench_upsample(out, weights, args.upsample)
         return
     if not args.skip_real:
         bench_pleiades(out, weights, args.scheduler)

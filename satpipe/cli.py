@@ -166,17 +166,21 @@ def select_views_cmd(scene, outdir, n_views, reference, min_angle, max_angle, ov
 @click.option("--overlap", type=int, default=None, help="Pixels shared by neighbouring tiles (default 64).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Where to run.")
 @click.option("--slope-maps", is_flag=True, default=None, help="Also write slope and slope-direction maps.")
+@click.option("--upsample", type=click.IntRange(1, 4), default=None, metavar="N",
+              help="Also infer at N times the resolution and average the two (default 1: off; 2: sharper "
+                   "relief and edges, about twice the time).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing result.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file with infer options (command-line flags win).")
-def infer_cmd(scene, outdir, pairs, weights, tile, overlap, device, slope_maps, overwrite, config_file) -> None:
+def infer_cmd(scene, outdir, pairs, weights, tile, overlap, device, slope_maps, upsample, overwrite,
+              config_file) -> None:
     """Infer per-view height maps with TS-SatMVSNet, tile by tile."""
     from satpipe.config import load_config
     from satpipe.pipelines.infer import InferConfig, run_infer
 
     config = load_config(InferConfig, config_file, {"pairs": pairs, "weights": weights, "tile": tile,
                                                     "overlap": overlap, "device": device,
-                                                    "slope_maps": slope_maps})
+                                                    "slope_maps": slope_maps, "upsample": upsample})
     result = run_infer([scene], outdir, config, overwrite=overwrite)
     views = result.info["infer"]["views"]
     shares = ", ".join(f"{k}: {100 * v['valid_fraction']:.0f}% valid" for k, v in views.items())

@@ -257,8 +257,8 @@ class ViewResult:
     seconds: float
 
 
-def _open_output(stack: ExitStack, path: Path, width: int, height: int, dtype: str, nodata, rpc: RPCModel,
-                 description: str, units: str | None):
+def open_view_raster(stack: ExitStack, path: Path, width: int, height: int, dtype: str, nodata, rpc: RPCModel,
+                     description: str, units: str | None):
     from satpipe.io.atomic import atomic_path
     from satpipe.io.rpc_formats import rpc_to_rasterio
 
@@ -323,17 +323,17 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
             if (ds.width, ds.height) != (view.width, view.height):
                 raise InputError(f"image is {ds.width}x{ds.height} pixels but the scene gives view {view.id!r} "
                                  f"{view.width}x{view.height}: the scene.json does not match its images", view.image)
-        out_h = _open_output(stack, out_heights, ref.width, ref.height, "float32", float("nan"), ref.rpc,
-                             "height (WGS84 ellipsoid)", "metre")
-        out_c = _open_output(stack, out_confidence, ref.width, ref.height, "float32", float("nan"), ref.rpc,
-                             "confidence (probability mass near the estimate)", None)
+        out_h = open_view_raster(stack, out_heights, ref.width, ref.height, "float32", float("nan"), ref.rpc,
+                                 "height (WGS84 ellipsoid)", "metre")
+        out_c = open_view_raster(stack, out_confidence, ref.width, ref.height, "float32", float("nan"), ref.rpc,
+                                 "confidence (probability mass near the estimate)", None)
         out_s = out_d = None
         if out_slope is not None:
-            out_s = _open_output(stack, out_slope, ref.width, ref.height, "float32", float("nan"), ref.rpc,
-                                 "slope |max(3x3) - centre|", "metre")
+            out_s = open_view_raster(stack, out_slope, ref.width, ref.height, "float32", float("nan"), ref.rpc,
+                                     "slope |max(3x3) - centre|", "metre")
         if out_slope_direction is not None:
-            out_d = _open_output(stack, out_slope_direction, ref.width, ref.height, "uint8", 255, ref.rpc,
-                                 "slope direction code (0-8, 4 vertical)", None)
+            out_d = open_view_raster(stack, out_slope_direction, ref.width, ref.height, "uint8", 255, ref.rpc,
+                                     "slope direction code (0-8, 4 vertical)", None)
         pool = ThreadPoolExecutor(workers, thread_name_prefix="satpipe-tile", initializer=_set_worker_threads,
                                   initargs=(worker_threads,))
         # on an error or an interrupt: drop the queued tiles, let the running ones finish

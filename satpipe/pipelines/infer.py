@@ -50,6 +50,10 @@ class InferConfig:
     tile_workers: int = 0  # tiles inferred at once on CPU (0: one per core, by `threads`; 1 on a Dask worker)
     source_margin: int = 16  # pixels added around each source window
     range_prepass: int = 4  # first infer at 1/N resolution to narrow each tile's height range (0: off)
+    #: also infer each view at N times its resolution and average the two height maps (1: off)
+    upsample: int = 1
+    #: the two passes are averaged where they differ by at most this many GSD (else the first stands)
+    upsample_max_difference_gsd: float = 2.0
     max_sources: int = 0  # 0: all the sources pairs.json lists
     slope_maps: bool = False
     planes: list[int] | None = None  # override the weights' plane counts
@@ -69,6 +73,10 @@ class InferConfig:
             raise ConfigError("source_margin, max_sources, threads, tile_workers and memory_gib must be >= 0")
         if self.range_prepass < 0 or self.range_prepass == 1:
             raise ConfigError(f"range_prepass must be 0 (off) or a factor >= 2, got {self.range_prepass}")
+        if not 1 <= self.upsample <= 4:
+            raise ConfigError(f"upsample must be 1 (off), 2, 3 or 4, got {self.upsample}")
+        if not self.upsample_max_difference_gsd > 0:
+            raise ConfigError(f"upsample_max_difference_gsd must be > 0, got {self.upsample_max_difference_gsd}")
         from satpipe.pipelines.executor import check_scheduler
 
         check_scheduler(self.scheduler)
@@ -145,6 +153,7 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
 
     from satpipe.io.atomic import remove_tree
     from satpipe.mvs.inference import coarse_pass, describe, infer_view
+    from satpipe.mvs.upsampled_pass import upsampled_pass
     from satpipe.mvs.train import resolve_device
 
     config: InferConfig = task["config"]
@@ -166,13 +175,33 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
                                      worker_threads=threads)
             finally:
                 remove_tree(work)
-        result = infer_view(
-            model, task["ref"], task["sources"], task["height_range"], task["gsd"], out / paths["heights"],
-            out / paths["confidence"], tile=config.tile, overlap=config.overlap, source_margin=config.source_margin,
-            device=device, out_slope=out / paths["slope"] if "slope" in paths else None,
-            out_slope_direction=out / paths["slope_direction"] if "slope_direction" in paths else None,
-            coarse=coarse, progress=progress, memory_limit_gib=config.memory_gib, tile_workers=workers,
-            worker_threads=threads)
+        slopes = {"out_slope": out / paths["slope"] if "slope" in paths else None,
+                  "out_slope_direction": out / paths["slope_direction"] if "slope_direction" in paths else None}
+        options = dict(tile=config.tile, overlap=config.overlap, source_margin=config.source_margin, device=device,
+                       memory_limit_gib=config.memory_gib, tile_workers=workers, worker_threads=threads)
+        if config.upsample == 1:
+            result = infer_view(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
+                                out / paths["heights"], out / paths["confidence"], coarse=coarse, progress=progress,
+                                **slopes, **options)
+        else:
+            work = out / ".upsample" / task["ref"].id
+            try:
+                work.mkdir(parents=True, exist_ok=True)
+                first = infer_view(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
+                                   work / "heights.tif", work / "confidence.tif", coarse=coarse, progress=progress,
+                                   **options)
+
+                def fine_progress(k: int, n: int) -> None:
+                    if progress is not None:
+                        progress(first.tiles + k, first.tiles + n)
+
+                result = upsampled_pass(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
+                                        config.upsample, first, work, out / paths["heights"],
+                                        out / paths["confidence"], coarse=coarse, progress=fine_progress,
+                                        max_difference_gsd=config.upsample_max_difference_gsd,
+                                        **slopes, **options)
+            finally:
+                remove_tree(work)
     return describe(result)
 
 
@@ -230,7 +259,8 @@ def run_infer(inputs: Sequence[str | Path], outdir: str | Path, config: InferCon
         tasks.append({"config": config, "ref": ref, "sources": [views[s] for s in seen], "height_range": (lo, hi),
                       "gsd": _scene_gsd(scene, scene.view(ref.id)), "out": str(out),
                       "paths": {name: f"{name}/{ref.id}.tif" for name in names}, "seen": seen,
-                      "tiles": len(plan_tiles(ref.width, ref.height, config.tile, config.overlap))})
+                      "tiles": sum(len(plan_tiles(ref.width * f, ref.height * f, config.tile, config.overlap))
+                                   for f in sorted({1, config.upsample}))})
     total = sum(t["tiles"] for t in tasks)
     done = [0]
     with make_executor(config.scheduler) as executor:
@@ -255,6 +285,7 @@ def run_infer(inputs: Sequence[str | Path], outdir: str | Path, config: InferCon
     from satpipe.io.atomic import remove_tree
 
     remove_tree(out / ".prepass")
+    remove_tree(out / ".upsample")
     products: dict[str, dict[str, str]] = {name: {} for name in names}
     report = {}
     for task, result in zip(tasks, results):

@@ -1,0 +1,148 @@
+"""A second inference pass on views upsampled by an integer factor, averaged into the first.
+
+The network's heights come out smoother than the surface by about two of its pixels (ridges
+low, valleys high, the edges of steps blurred). Inferred on the views resampled to F times
+as many pixels per side (bicubic; RPCs scaled to match; the GSD divided by F), that blur
+shrinks to about 2/F of a view pixel; where texture is weak, the finer pass sees less of it
+per pixel and is noisier. The two passes are therefore averaged: a view pixel gets the mean
+of its first-pass height and the mean of its F x F fine heights where all of those are
+valid and the two differ by at most `max_difference` (a couple of GSD: the fine pass's
+outliers on weak texture would otherwise make the views disagree), and its first-pass
+height alone elsewhere (confidence likewise). Memory stays at a few strips of rows: the
+upsampled images are written in strips, and the averaging reads both height maps in strips.
+"""
+
+from __future__ import annotations
+
+from contextlib import ExitStack
+from pathlib import Path
+
+import numpy as np
+import torch
+from rasterio.errors import RasterioIOError
+from rasterio.windows import Window
+
+from satpipe.errors import InputError, ResourceError
+from satpipe.io.raster import open_raster, read_intensity
+from satpipe.mvs.inference import ViewInput, ViewResult, infer_view, open_view_raster
+from satpipe.mvs.slope import slope_direction, slope_map
+
+
+def write_upsampled(view: ViewInput, factor: int, path: Path, strip_rows: int = 64) -> ViewInput:
+    """The view resampled to `factor` times its pixels per side (bicubic, pixel-centre aligned), with its RPC.
+
+    A fine pixel is valid (else NaN) where the 3x3 source pixels around it are all valid, so no
+    value interpolated from nodata is matched. Written in strips of `strip_rows` source rows,
+    each read with two rows of margin: the same values as resampling the whole image at once.
+    """
+    import cv2
+    from scipy.ndimage import binary_erosion
+
+    w, h = view.width * factor, view.height * factor
+    rpc = view.rpc.scaled(1.0 / factor)
+    with ExitStack() as stack:
+        src = stack.enter_context(open_raster(view.image))
+        dst = open_view_raster(stack, path, w, h, "float32", float("nan"), rpc, "intensity", None)
+        for r0 in range(0, view.height, strip_rows):
+            r1 = min(r0 + strip_rows, view.height)
+            a, b = max(r0 - 2, 0), min(r1 + 2, view.height)
+            try:
+                values, valid = read_intensity(src, Window(0, a, view.width, b - a))
+            except RasterioIOError:
+                raise InputError("pixels could not be read: file truncated or corrupt?", view.image) from None
+            values = np.where(valid, values, 0.0).astype(np.float32)
+            fine = cv2.resize(values, (w, (b - a) * factor), interpolation=cv2.INTER_CUBIC)
+            sure = binary_erosion(valid, np.ones((3, 3), bool), border_value=1)
+            sure = sure.repeat(factor, axis=0).repeat(factor, axis=1)
+            rows = slice((r0 - a) * factor, (r1 - a) * factor)
+            dst.write(np.where(sure, fine, np.nan)[rows], 1, window=Window(0, r0 * factor, w, (r1 - r0) * factor))
+    return ViewInput(view.id, path, rpc, w, h)
+
+
+def _block_mean(fine: np.ndarray, factor: int) -> np.ndarray:
+    """(h F, w F) -> (h, w) means of F x F blocks; NaN where any of a block is."""
+    h, w = fine.shape[0] // factor, fine.shape[1] // factor
+    return fine[:h * factor, :w * factor].reshape(h, factor, w, factor).mean(axis=(1, 3))
+
+
+def average_passes(ref: ViewInput, first: tuple[Path, Path], fine: tuple[Path, Path], factor: int,
+                   max_difference: float, out_heights: Path, out_confidence: Path, out_slope: Path | None = None,
+                   out_slope_direction: Path | None = None, strip_rows: int = 256) -> int:
+    """Write the mean of the first pass (heights, confidence) and the block means of the fine one
+    where those heights differ by at most `max_difference` metres; the first pass elsewhere.
+
+    Returns the number of valid pixels (those of the first pass). Slope maps, when asked,
+    are computed on the averaged heights (each strip read with a row of margin).
+    """
+    with ExitStack() as stack:
+        first_h, first_c = (stack.enter_context(open_raster(p)) for p in first)
+        fine_h, fine_c = (stack.enter_context(open_raster(p)) for p in fine)
+        out_h = open_view_raster(stack, out_heights, ref.width, ref.height, "float32", float("nan"), ref.rpc,
+                                 "height (WGS84 ellipsoid)", "metre")
+        out_c = open_view_raster(stack, out_confidence, ref.width, ref.height, "float32", float("nan"), ref.rpc,
+                                 "confidence (probability mass near the estimate)", None)
+        out_s = out_d = None
+        if out_slope is not None:
+            out_s = open_view_raster(stack, out_slope, ref.width, ref.height, "float32", float("nan"), ref.rpc,
+                                     "slope |max(3x3) - centre|", "metre")
+        if out_slope_direction is not None:
+            out_d = open_view_raster(stack, out_slope_direction, ref.width, ref.height, "uint8", 255, ref.rpc,
+                                     "slope direction code (0-8, 4 vertical)", None)
+
+        def averaged(a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+            win = Window(0, a, ref.width, b - a)
+            fine_win = Window(0, a * factor, ref.width * factor, (b - a) * factor)
+            h1, c1 = (ds.read(1, window=win).astype(np.float64) for ds in (first_h, first_c))
+            h2, c2 = (_block_mean(ds.read(1, window=fine_win).astype(np.float64), factor) for ds in (fine_h, fine_c))
+            with np.errstate(invalid="ignore"):
+                both = np.isfinite(h2) & np.isfinite(c2) & (np.abs(h2 - h1) <= max_difference)
+            return np.where(both, 0.5 * (h1 + h2), h1), np.where(both, 0.5 * (c1 + c2), c1)
+
+        n_valid = 0
+        for r0 in range(0, ref.height, strip_rows):
+            r1 = min(r0 + strip_rows, ref.height)
+            a, b = max(r0 - 1, 0), min(r1 + 1, ref.height)
+            heights, confidence = averaged(a, b)
+            rows = slice(r0 - a, r1 - a)
+            win = Window(0, r0, ref.width, r1 - r0)
+            out_h.write(heights[rows].astype(np.float32), 1, window=win)
+            out_c.write(confidence[rows].astype(np.float32), 1, window=win)
+            valid = np.isfinite(heights[rows])
+            n_valid += int(valid.sum())
+            if out_s is not None or out_d is not None:
+                t = torch.from_numpy(heights)[None, None]  # (1, 1, rows, w): NaN neighbours give NaN slopes
+                if out_s is not None:
+                    s = slope_map(t)[0, 0].numpy()[rows]
+                    out_s.write(np.where(valid, s, np.nan).astype(np.float32), 1, window=win)
+                if out_d is not None:
+                    d = slope_direction(torch.nan_to_num(t, nan=-1e30))[0].numpy()[rows]
+                    out_d.write(np.where(valid, d, 255).astype(np.uint8), 1, window=win)
+    return n_valid
+
+
+def upsampled_pass(model, ref: ViewInput, sources: list[ViewInput], height_range: tuple[float, float], gsd: float,
+                   factor: int, first: ViewResult, workdir: Path, out_heights: Path, out_confidence: Path, *,
+                   max_difference_gsd: float = 2.0, coarse: tuple[np.ndarray, int, float] | None = None,
+                   out_slope: Path | None = None, out_slope_direction: Path | None = None,
+                   **infer_options) -> ViewResult:
+    """Infer the view again at `factor` times its resolution and write the average of both passes
+    (where they differ by at most `max_difference_gsd` GSD).
+
+    `first` is the first pass's result (its rasters in workdir or elsewhere, not the outputs);
+    a coarse pass's map serves this pass too (its factor times `factor`), so both passes
+    search the same heights. infer_options go to `infer_view` (tile, overlap, device, ...).
+    """
+    workdir.mkdir(parents=True, exist_ok=True)
+    fine_views = [write_upsampled(v, factor, workdir / f"view_{v.id}.tif") for v in [ref, *sources]]
+    fine_coarse = (coarse[0], coarse[1] * factor, coarse[2]) if coarse is not None else None
+    try:
+        fine = infer_view(model, fine_views[0], fine_views[1:], height_range, gsd / factor,
+                          workdir / "fine_heights.tif", workdir / "fine_confidence.tif", coarse=fine_coarse,
+                          **infer_options)
+    except ResourceError as exc:  # name the user's image, not the upsampled copy
+        raise ResourceError(f"{exc.problem} (upsampled pass at {factor}x)", ref.image) from None
+    n_valid = average_passes(ref, (first.heights, first.confidence), (fine.heights, fine.confidence), factor,
+                             max_difference_gsd * gsd, out_heights, out_confidence, out_slope, out_slope_direction)
+    return ViewResult(heights=out_heights, confidence=out_confidence, valid_fraction=n_valid / (ref.width * ref.height),
+                      at_range_limit=first.at_range_limit, tiles=first.tiles + fine.tiles,
+                      search_range_m=first.search_range_m, seconds=first.seconds + fine.seconds)
