@@ -11,7 +11,7 @@ from satpipe.errors import ConfigError
 from satpipe.io.scene import load_scene
 from satpipe.mvs.inference import ViewInput
 from satpipe.mvs.model import ModelConfig, TSSatMVSNet
-from satpipe.mvs.upsampled_pass import average_passes, write_upsampled
+from satpipe.mvs.upsampled_pass import average_passes, fine_weight, write_upsampled
 from satpipe.mvs.weights_file import save_weights
 from satpipe.pipelines.infer import InferConfig, run_infer
 from tests.mvs_testkit import make_rpc, write_scene_folder
@@ -84,7 +84,7 @@ def test_passes_are_averaged_where_the_fine_block_is_whole(tmp_path):
     paths = [_raster(tmp_path / f"{n}.tif", a, rpc) for n, a in
              (("h1", first_h), ("c1", np.where(np.isnan(first_h), np.nan, 0.2)), ("h2", fine_h), ("c2", np.full((6, 8), 0.6)))]
     ref = ViewInput("v", paths[0], rpc, 4, 3)
-    n = average_passes(ref, (paths[0], paths[1]), (paths[2], paths[3]), 2, 2.5, tmp_path / "h.tif",
+    n = average_passes(ref, (paths[0], paths[1]), (paths[2], paths[3]), 2, 2.5, 0.0, tmp_path / "h.tif",
                        tmp_path / "c.tif", tmp_path / "s.tif", strip_rows=1)
     assert n == 11
     with rasterio.open(tmp_path / "h.tif") as ds:
@@ -102,11 +102,26 @@ def test_passes_are_averaged_where_the_fine_block_is_whole(tmp_path):
     assert s[1, 1] == pytest.approx(h[2, 2] - h[1, 1], abs=1e-5)  # the slope of the averaged heights
 
 
+def test_the_fine_pass_weighs_where_the_surface_bends():
+    y, x = np.mgrid[-6:7, -6:7].astype(float)
+    plane = 100.0 + 0.7 * x - 0.3 * y  # (13, 13): a steep slope without curvature
+    assert np.allclose(fine_weight(plane, 0.1), 0.0)
+    bowl = 0.01 * (x ** 2 + y ** 2)  # Laplacian 0.04 m per pixel^2, also after a 3x3 mean
+    assert np.allclose(fine_weight(bowl, 0.08), 0.25) and np.allclose(fine_weight(bowl, 0.02), 0.5)
+    assert np.allclose(fine_weight(bowl, 0.0), 0.5)
+    holed = bowl.copy()
+    holed[6, 6] = np.nan
+    w = fine_weight(holed, 0.02)  # (9, 9): no weight within two pixels of the hole
+    assert (w[2:7, 2:7] == 0).all() and w[0, 0] == pytest.approx(0.5)
+
+
 def test_upsample_must_be_a_small_factor():
     with pytest.raises(ConfigError, match="upsample"):
         InferConfig(upsample=0).validate()
     with pytest.raises(ConfigError, match="upsample"):
         InferConfig(upsample=5).validate()
+    with pytest.raises(ConfigError, match="upsample_curvature_gsd"):
+        InferConfig(upsample=2, upsample_curvature_gsd=-1.0).validate()
 
 
 @pytest.mark.slow

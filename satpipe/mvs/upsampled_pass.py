@@ -8,7 +8,10 @@ per pixel and is noisier. The two passes are therefore averaged: a view pixel ge
 of its first-pass height and the mean of its F x F fine heights where all of those are
 valid and the two differ by at most `max_difference` (a couple of GSD: the fine pass's
 outliers on weak texture would otherwise make the views disagree), and its first-pass
-height alone elsewhere (confidence likewise). Memory stays at a few strips of rows: the
+height alone elsewhere (confidence likewise). The blur matters only where the surface bends
+(its error is about sigma^2 / 2 times the Laplacian, sigma ~ 2 px), and on smooth slopes the
+fine pass's noise would outweigh it, so the fine pass's weight is one half where the first
+pass's Laplacian (of its 3x3 mean) reaches `curvature` and falls in proportion below it. Memory stays at a few strips of rows: the
 upsampled images are written in strips, and the averaging reads both height maps in strips.
 """
 
@@ -65,11 +68,32 @@ def _block_mean(fine: np.ndarray, factor: int) -> np.ndarray:
     return fine[:h * factor, :w * factor].reshape(h, factor, w, factor).mean(axis=(1, 3))
 
 
+def fine_weight(heights: np.ndarray, curvature: float) -> np.ndarray:
+    """(h, w) weights of the fine pass, from first-pass heights with two rows and columns of margin.
+
+    heights: (h + 4, w + 4) metres. One half where |Laplacian| of the 3x3 mean reaches
+    `curvature` (metres per pixel^2), in proportion below; 0 where the 5x5 around a pixel
+    holds a NaN; one half everywhere when `curvature` <= 0.
+    """
+    from scipy.ndimage import laplace, uniform_filter
+
+    h, w = heights.shape[0] - 4, heights.shape[1] - 4
+    if curvature <= 0:
+        return np.full((h, w), 0.5)
+    finite = np.isfinite(heights)
+    smooth = uniform_filter(np.where(finite, heights, 0.0), 3, mode="nearest")
+    bend = np.abs(laplace(smooth, mode="nearest"))[2:-2, 2:-2]
+    whole = uniform_filter(finite.astype(np.float64), 5, mode="constant", cval=1.0)[2:-2, 2:-2] > 1 - 1e-9
+    return np.where(whole, 0.5 * np.minimum(1.0, bend / curvature), 0.0)
+
+
 def average_passes(ref: ViewInput, first: tuple[Path, Path], fine: tuple[Path, Path], factor: int,
-                   max_difference: float, out_heights: Path, out_confidence: Path, out_slope: Path | None = None,
-                   out_slope_direction: Path | None = None, strip_rows: int = 256) -> int:
-    """Write the mean of the first pass (heights, confidence) and the block means of the fine one
-    where those heights differ by at most `max_difference` metres; the first pass elsewhere.
+                   max_difference: float, curvature: float, out_heights: Path, out_confidence: Path,
+                   out_slope: Path | None = None, out_slope_direction: Path | None = None,
+                   strip_rows: int = 256) -> int:
+    """Write the weighted mean of the first pass (heights, confidence) and the block means of the
+    fine one (`fine_weight`) where those heights differ by at most `max_difference` metres; the
+    first pass elsewhere. `curvature` in metres per pixel^2.
 
     Returns the number of valid pixels (those of the first pass). Slope maps, when asked,
     are computed on the averaged heights (each strip read with a row of margin).
@@ -90,13 +114,15 @@ def average_passes(ref: ViewInput, first: tuple[Path, Path], fine: tuple[Path, P
                                      "slope direction code (0-8, 4 vertical)", None)
 
         def averaged(a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
-            win = Window(0, a, ref.width, b - a)
+            wide = first_h.read(1, window=Window(-2, a - 2, ref.width + 4, b - a + 4), boundless=True,
+                                fill_value=np.nan).astype(np.float64)
+            h1, c1 = wide[2:-2, 2:-2], first_c.read(1, window=Window(0, a, ref.width, b - a)).astype(np.float64)
             fine_win = Window(0, a * factor, ref.width * factor, (b - a) * factor)
-            h1, c1 = (ds.read(1, window=win).astype(np.float64) for ds in (first_h, first_c))
             h2, c2 = (_block_mean(ds.read(1, window=fine_win).astype(np.float64), factor) for ds in (fine_h, fine_c))
             with np.errstate(invalid="ignore"):
                 both = np.isfinite(h2) & np.isfinite(c2) & (np.abs(h2 - h1) <= max_difference)
-            return np.where(both, 0.5 * (h1 + h2), h1), np.where(both, 0.5 * (c1 + c2), c1)
+            w = np.where(both, fine_weight(wide, curvature), 0.0)
+            return (np.where(both, (1 - w) * h1 + w * h2, h1), np.where(both, (1 - w) * c1 + w * c2, c1))
 
         n_valid = 0
         for r0 in range(0, ref.height, strip_rows):
@@ -122,11 +148,13 @@ def average_passes(ref: ViewInput, first: tuple[Path, Path], fine: tuple[Path, P
 
 def upsampled_pass(model, ref: ViewInput, sources: list[ViewInput], height_range: tuple[float, float], gsd: float,
                    factor: int, first: ViewResult, workdir: Path, out_heights: Path, out_confidence: Path, *,
-                   max_difference_gsd: float = 2.0, coarse: tuple[np.ndarray, int, float] | None = None,
+                   max_difference_gsd: float = 2.0, curvature_gsd: float = 0.05,
+                   coarse: tuple[np.ndarray, int, float] | None = None,
                    out_slope: Path | None = None, out_slope_direction: Path | None = None,
                    **infer_options) -> ViewResult:
     """Infer the view again at `factor` times its resolution and write the average of both passes
-    (where they differ by at most `max_difference_gsd` GSD).
+    (where they differ by at most `max_difference_gsd` GSD; the fine pass weighing one half where
+    the first's Laplacian reaches `curvature_gsd` GSD per pixel^2, less where it bends less).
 
     `first` is the first pass's result (its rasters in workdir or elsewhere, not the outputs);
     a coarse pass's map serves this pass too (its factor times `factor`), so both passes
@@ -142,7 +170,8 @@ def upsampled_pass(model, ref: ViewInput, sources: list[ViewInput], height_range
     except ResourceError as exc:  # name the user's image, not the upsampled copy
         raise ResourceError(f"{exc.problem} (upsampled pass at {factor}x)", ref.image) from None
     n_valid = average_passes(ref, (first.heights, first.confidence), (fine.heights, fine.confidence), factor,
-                             max_difference_gsd * gsd, out_heights, out_confidence, out_slope, out_slope_direction)
+                             max_difference_gsd * gsd, curvature_gsd * gsd, out_heights, out_confidence, out_slope,
+                             out_slope_direction)
     return ViewResult(heights=out_heights, confidence=out_confidence, valid_fraction=n_valid / (ref.width * ref.height),
                       at_range_limit=first.at_range_limit, tiles=first.tiles + fine.tiles,
                       search_range_m=first.search_range_m, seconds=first.seconds + fine.seconds)

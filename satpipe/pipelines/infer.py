@@ -54,6 +54,9 @@ class InferConfig:
     upsample: int = 1
     #: the two passes are averaged where they differ by at most this many GSD (else the first stands)
     upsample_max_difference_gsd: float = 2.0
+    #: the fine pass weighs one half where the first pass's Laplacian reaches this (GSD per
+    #: pixel^2), in proportion below: the blur it corrects matters where the surface bends (0: always half)
+    upsample_curvature_gsd: float = 0.05
     max_sources: int = 0  # 0: all the sources pairs.json lists
     slope_maps: bool = False
     planes: list[int] | None = None  # override the weights' plane counts
@@ -77,6 +80,8 @@ class InferConfig:
             raise ConfigError(f"upsample must be 1 (off), 2, 3 or 4, got {self.upsample}")
         if not self.upsample_max_difference_gsd > 0:
             raise ConfigError(f"upsample_max_difference_gsd must be > 0, got {self.upsample_max_difference_gsd}")
+        if not self.upsample_curvature_gsd >= 0:
+            raise ConfigError(f"upsample_curvature_gsd must be >= 0, got {self.upsample_curvature_gsd}")
         from satpipe.pipelines.executor import check_scheduler
 
         check_scheduler(self.scheduler)
@@ -199,6 +204,7 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
                                         config.upsample, first, work, out / paths["heights"],
                                         out / paths["confidence"], coarse=coarse, progress=fine_progress,
                                         max_difference_gsd=config.upsample_max_difference_gsd,
+                                        curvature_gsd=config.upsample_curvature_gsd,
                                         **slopes, **options)
             finally:
                 remove_tree(work)
