@@ -276,6 +276,21 @@ def open_view_raster(stack: ExitStack, path: Path, width: int, height: int, dtyp
     return ds
 
 
+def open_view_outputs(stack: ExitStack, ref: "ViewInput", heights: Path, confidence: Path, slope: Path | None,
+                      slope_direction: Path | None) -> tuple:
+    """The output rasters of a view (atomic, closed by `stack`): heights, confidence, and the slope
+    and slope-direction maps or None where not asked."""
+    def raster(path: Path | None, dtype: str, nodata, description: str, units: str | None):
+        if path is None:
+            return None
+        return open_view_raster(stack, path, ref.width, ref.height, dtype, nodata, ref.rpc, description, units)
+
+    return (raster(heights, "float32", float("nan"), "height (WGS84 ellipsoid)", "metre"),
+            raster(confidence, "float32", float("nan"), "confidence (probability mass near the estimate)", None),
+            raster(slope, "float32", float("nan"), "slope |max(3x3) - centre|", "metre"),
+            raster(slope_direction, "uint8", 255, "slope direction code (0-8, 4 vertical)", None))
+
+
 def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], height_range: tuple[float, float],
                gsd: float, out_heights: Path, out_confidence: Path, *, tile: int = 512, overlap: int = 64,
                source_margin: int = 16, device: torch.device | str = "cpu", out_slope: Path | None = None,
@@ -323,17 +338,8 @@ def infer_view(model: TSSatMVSNet, ref: ViewInput, sources: list[ViewInput], hei
             if (ds.width, ds.height) != (view.width, view.height):
                 raise InputError(f"image is {ds.width}x{ds.height} pixels but the scene gives view {view.id!r} "
                                  f"{view.width}x{view.height}: the scene.json does not match its images", view.image)
-        out_h = open_view_raster(stack, out_heights, ref.width, ref.height, "float32", float("nan"), ref.rpc,
-                                 "height (WGS84 ellipsoid)", "metre")
-        out_c = open_view_raster(stack, out_confidence, ref.width, ref.height, "float32", float("nan"), ref.rpc,
-                                 "confidence (probability mass near the estimate)", None)
-        out_s = out_d = None
-        if out_slope is not None:
-            out_s = open_view_raster(stack, out_slope, ref.width, ref.height, "float32", float("nan"), ref.rpc,
-                                     "slope |max(3x3) - centre|", "metre")
-        if out_slope_direction is not None:
-            out_d = open_view_raster(stack, out_slope_direction, ref.width, ref.height, "uint8", 255, ref.rpc,
-                                     "slope direction code (0-8, 4 vertical)", None)
+        out_h, out_c, out_s, out_d = open_view_outputs(stack, ref, out_heights, out_confidence, out_slope,
+                                                       out_slope_direction)
         pool = ThreadPoolExecutor(workers, thread_name_prefix="satpipe-tile", initializer=_set_worker_threads,
                                   initargs=(worker_threads,))
         # on an error or an interrupt: drop the queued tiles, let the running ones finish

@@ -27,7 +27,7 @@ from rasterio.windows import Window
 
 from satpipe.errors import InputError, ResourceError
 from satpipe.io.raster import open_raster, read_intensity
-from satpipe.mvs.inference import ViewInput, ViewResult, infer_view, open_view_raster
+from satpipe.mvs.inference import ViewInput, ViewResult, infer_view, open_view_outputs, open_view_raster
 from satpipe.mvs.slope import slope_direction, slope_map
 
 
@@ -101,17 +101,8 @@ def average_passes(ref: ViewInput, first: tuple[Path, Path], fine: tuple[Path, P
     with ExitStack() as stack:
         first_h, first_c = (stack.enter_context(open_raster(p)) for p in first)
         fine_h, fine_c = (stack.enter_context(open_raster(p)) for p in fine)
-        out_h = open_view_raster(stack, out_heights, ref.width, ref.height, "float32", float("nan"), ref.rpc,
-                                 "height (WGS84 ellipsoid)", "metre")
-        out_c = open_view_raster(stack, out_confidence, ref.width, ref.height, "float32", float("nan"), ref.rpc,
-                                 "confidence (probability mass near the estimate)", None)
-        out_s = out_d = None
-        if out_slope is not None:
-            out_s = open_view_raster(stack, out_slope, ref.width, ref.height, "float32", float("nan"), ref.rpc,
-                                     "slope |max(3x3) - centre|", "metre")
-        if out_slope_direction is not None:
-            out_d = open_view_raster(stack, out_slope_direction, ref.width, ref.height, "uint8", 255, ref.rpc,
-                                     "slope direction code (0-8, 4 vertical)", None)
+        out_h, out_c, out_s, out_d = open_view_outputs(stack, ref, out_heights, out_confidence, out_slope,
+                                                       out_slope_direction)
 
         def averaged(a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
             wide = first_h.read(1, window=Window(-2, a - 2, ref.width + 4, b - a + 4), boundless=True,

@@ -9,7 +9,9 @@
 
 Each reference view (pairs.json, else every view with all others as sources) is inferred
 tile by tile (satpipe.mvs.inference), after a coarse pass at 1/4 resolution over the whole
-height range that narrows each tile's search range (`range_prepass`). Reference views are independent tasks: with
+height range that narrows each tile's search range (`range_prepass`), and with `upsample`
+a second pass at N times the resolution blended into the first (satpipe.mvs.upsampled_pass).
+Reference views are independent tasks: with
 `scheduler` local[:N] or tcp://HOST:PORT they run on Dask workers (one torch thread each,
 the model loaded once per worker), writing into `outdir` on a file system the workers share.
 """
@@ -50,7 +52,7 @@ class InferConfig:
     tile_workers: int = 0  # tiles inferred at once on CPU (0: one per core, by `threads`; 1 on a Dask worker)
     source_margin: int = 16  # pixels added around each source window
     range_prepass: int = 4  # first infer at 1/N resolution to narrow each tile's height range (0: off)
-    #: also infer each view at N times its resolution and average the two height maps (1: off)
+    #: also infer each view at N times its resolution and blend the two height maps (1: off)
     upsample: int = 1
     #: the two passes are averaged where they differ by at most this many GSD (else the first stands)
     upsample_max_difference_gsd: float = 2.0
@@ -158,8 +160,8 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
 
     from satpipe.io.atomic import remove_tree
     from satpipe.mvs.inference import coarse_pass, describe, infer_view
-    from satpipe.mvs.upsampled_pass import upsampled_pass
     from satpipe.mvs.train import resolve_device
+    from satpipe.mvs.upsampled_pass import upsampled_pass
 
     config: InferConfig = task["config"]
     if config.threads:
