@@ -11,9 +11,9 @@ Each reference view (pairs.json, else every view with all others as sources) is 
 tile by tile (satpipe.mvs.inference), after a coarse pass at 1/4 resolution over the whole
 height range that narrows each tile's search range (`range_prepass`), and with `upsample`
 a second pass at N times the resolution blended into the first (satpipe.mvs.upsampled_pass).
-Reference views are independent tasks: with
-`scheduler` local[:N] or tcp://HOST:PORT they run on Dask workers (one torch thread each,
-the model loaded once per worker), writing into `outdir` on a file system the workers share.
+Reference views are independent tasks: with `scheduler` local[:N] or tcp://HOST:PORT they
+run on Dask workers (one torch thread each, the model loaded once per worker), writing into
+`outdir` on a file system the workers share.
 """
 
 from __future__ import annotations
