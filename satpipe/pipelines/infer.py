@@ -186,17 +186,17 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
                   "out_slope_direction": out / paths["slope_direction"] if "slope_direction" in paths else None}
         options = dict(tile=config.tile, overlap=config.overlap, source_margin=config.source_margin, device=device,
                        memory_limit_gib=config.memory_gib, tile_workers=workers, worker_threads=threads)
-        if config.upsample == 1:
-            result = infer_view(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
-                                out / paths["heights"], out / paths["confidence"], coarse=coarse, progress=progress,
-                                **slopes, **options)
-        else:
-            work = out / ".upsample" / task["ref"].id
-            try:
+        fine = config.upsample > 1
+        work = out / ".upsample" / task["ref"].id
+        try:
+            if fine:  # the first pass goes to the work folder, the blend of both passes to the outputs
                 work.mkdir(parents=True, exist_ok=True)
-                first = infer_view(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
-                                   work / "heights.tif", work / "confidence.tif", coarse=coarse, progress=progress,
-                                   **options)
+            first_out = ((work / "heights.tif", work / "confidence.tif") if fine
+                         else (out / paths["heights"], out / paths["confidence"]))
+            result = infer_view(model, task["ref"], task["sources"], task["height_range"], task["gsd"], *first_out,
+                                coarse=coarse, progress=progress, **({} if fine else slopes), **options)
+            if fine:
+                first = result
 
                 def fine_progress(k: int, n: int) -> None:
                     if progress is not None:
@@ -208,7 +208,8 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
                                         max_difference_gsd=config.upsample_max_difference_gsd,
                                         curvature_gsd=config.upsample_curvature_gsd,
                                         **slopes, **options)
-            finally:
+        finally:
+            if fine:
                 remove_tree(work)
     return describe(result)
 
