@@ -169,10 +169,12 @@ def select_views_cmd(scene, outdir, n_views, reference, min_angle, max_angle, ov
 @click.option("--upsample", type=click.IntRange(1, 4), default=None, metavar="N",
               help="Also infer at N times the resolution and average the two (default 1: off; 2: sharper "
                    "relief and edges, about twice the time).")
+@click.option("--refine/--no-refine", default=None,
+              help="Sharpen each height map where its image shows the edge (the height refiner).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing result.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file with infer options (command-line flags win).")
-def infer_cmd(scene, outdir, pairs, weights, tile, overlap, device, slope_maps, upsample, overwrite,
+def infer_cmd(scene, outdir, pairs, weights, tile, overlap, device, slope_maps, upsample, refine, overwrite,
               config_file) -> None:
     """Infer per-view height maps with TS-SatMVSNet, tile by tile."""
     from satpipe.config import load_config
@@ -180,7 +182,8 @@ def infer_cmd(scene, outdir, pairs, weights, tile, overlap, device, slope_maps, 
 
     config = load_config(InferConfig, config_file, {"pairs": pairs, "weights": weights, "tile": tile,
                                                     "overlap": overlap, "device": device,
-                                                    "slope_maps": slope_maps, "upsample": upsample})
+                                                    "slope_maps": slope_maps, "upsample": upsample,
+                                                    "refine": refine})
     result = run_infer([scene], outdir, config, overwrite=overwrite)
     views = result.info["infer"]["views"]
     shares = ", ".join(f"{k}: {100 * v['valid_fraction']:.0f}% valid" for k, v in views.items())
@@ -450,6 +453,31 @@ def train_cmd(config_file, outdir, resume, iterations, device, overwrite) -> Non
     best = summary["best_val_mae"]
     click.echo(f"satpipe train: {summary['iterations']} iterations in {summary['wall_s']:.0f} s, "
                f"best validation MAE {'n/a' if best is None else f'{best:.3f} m'}; weights in {outdir}/weights.pt")
+
+
+@cli.command("train-refiner")
+@click.argument("config_file", required=False, type=click.Path(dir_okay=False))
+@click.option("--out", "outdir", type=click.Path(file_okay=False), required=True, help="Run folder.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its last checkpoint.")
+@click.option("--iterations", type=int, default=None, help="Total iterations (overrides the config).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Where to train.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing run in --out.")
+def train_refiner_cmd(config_file, outdir, resume, iterations, device, overwrite) -> None:
+    """Train the height refiner on infer outputs of synthetic scenes (CONFIG_FILE: TOML, see docs/model.md)."""
+    from pathlib import Path
+
+    from satpipe.pipelines.train_refiner import load_refiner_train_config, run_train_refiner
+
+    if config_file is None and not resume:
+        raise click.UsageError("give a CONFIG_FILE (or --resume with --out)")
+    overrides = {"iterations": iterations, "device": device}
+    source = config_file or (Path(outdir) / "config.toml" if iterations is not None or device is not None else None)
+    config = load_refiner_train_config(source, overrides) if source else None
+    summary = run_train_refiner(outdir, config, resume=resume, overwrite=overwrite)
+    val = summary.get("validation")
+    figures = (f"; validation MAE {val['mae_before']:.3f} -> {val['mae_after']:.3f} m" if val else "")
+    click.echo(f"satpipe train-refiner: {summary['iterations']} iterations in {summary['wall_s']:.0f} s{figures}; "
+               f"weights in {outdir}/weights.pt")
 
 
 @cli.group("synth", invoke_without_command=True)

@@ -134,7 +134,7 @@ def test_infer_with_an_upsampled_pass(scene_dir, tmp_path):
     run_infer([scene_dir], tmp_path / "two", InferConfig(**common, upsample=2, slope_maps=True),
               progress=lambda done, total: ticks.append((done, total)))
     assert ticks[-1][0] == ticks[-1][1] and ticks[-1][1] > 3 * 3  # both passes' tiles counted
-    assert not (tmp_path / "two" / ".upsample").exists()
+    assert not (tmp_path / "two" / ".passes").exists()
     scene = load_scene(tmp_path / "two")
     for v in scene.views:
         with rasterio.open(scene.product_path("heights", v.id)) as ds:

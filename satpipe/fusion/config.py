@@ -38,6 +38,10 @@ class FuseDsmConfig:
     max_reprojection_px: float = 1.0
     #: consistency: largest height difference, in multiples of the GSD
     max_height_diff_gsd: float = 3.0
+    #: consistency: where `satpipe infer` refined the heights, test the network's heights before
+    #: the refiner (products["unrefined_heights"]; sharpened edges one pixel apart would fail
+    #: the round trip), and fuse the refined ones
+    check_unrefined: bool = True
     #: drop pixels whose confidence is below this (None: no confidence filter)
     min_confidence: float | None = None
     #: point-cloud outlier removal (open3d): none, statistical, radius or both; the radius

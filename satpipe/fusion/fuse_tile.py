@@ -41,10 +41,12 @@ def fuse_tile(plan, tile: Tile) -> TileReport:
     pts = tile_points(plan, tile)
     stats = dict(pts.stats)
     if len(pts.x) and cfg.outliers != "none":
-        keep = outlier_mask(np.stack([pts.x, pts.y, pts.z], axis=1), cfg.outliers,
-                            neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std_ratio,
-                            radius=cfg.outlier_radius_cells * plan.grid.resolution,
-                            min_points=cfg.outlier_min_points)
+        tested = pts.filter_points()  # (N, 3)
+        keep = np.isfinite(tested).all(axis=1)
+        keep[keep] = outlier_mask(tested[keep], cfg.outliers, neighbors=cfg.outlier_neighbors,
+                                  std_ratio=cfg.outlier_std_ratio,
+                                  radius=cfg.outlier_radius_cells * plan.grid.resolution,
+                                  min_points=cfg.outlier_min_points)
         stats["removed_outliers"] = int((pts.core & ~keep).sum())
         pts = pts.subset(keep)
     else:

@@ -4,6 +4,8 @@ A height map is a float32 raster in its view's own pixel grid (same width and he
 the view), heights in WGS84 ellipsoidal metres, nodata (or NaN) where there is no height.
 They come from the scene's products["heights"] (what `satpipe infer` writes) or from any
 folder of `<view_id>.tif`; confidences likewise from products["confidence"] or a folder.
+Where `satpipe infer` refined its heights it also lists the network's heights before the
+refiner (products["unrefined_heights"]): the consistency test may be run on those.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ class HeightMap:
     hmax: float  # largest valid height in the map
     valid: int  # number of pixels with a height
     confidence_path: Path | None = None
+    check_path: Path | None = None  # heights the consistency test reads instead (same valid pixels)
 
     def rpc_model(self):
         from satpipe.geometry.rpc import RPCModel
@@ -49,10 +52,12 @@ class HeightMap:
         """The window (x0, y0, w, h) of heights (and confidences), NaN where there is none."""
         x0, y0, w, h = window
         heights = read_nodata_masked(self.path, window).astype(np.float64)  # (h, w)
-        confidence = None
+        confidence = check = None
         if self.confidence_path is not None:
             confidence = read_nodata_masked(self.confidence_path, window)  # (h, w) float32
-        return HeightWindow(self.view_index, self.rpc_model(), x0, y0, heights, confidence)
+        if self.check_path is not None:
+            check = np.where(np.isfinite(heights), read_nodata_masked(self.check_path, window), np.nan)  # (h, w)
+        return HeightWindow(self.view_index, self.rpc_model(), x0, y0, heights, confidence, check)
 
 
 @dataclass
@@ -65,6 +70,13 @@ class HeightWindow:
     y0: int  # image row of heights[0, :]
     heights: np.ndarray  # (h, w) float64, NaN = no height
     confidence: np.ndarray | None = None  # (h, w) float32, NaN = none
+    check_heights: np.ndarray | None = None  # (h, w) float64: what the consistency test reads, if not heights
+
+    def for_checks(self) -> "HeightWindow":
+        """This window with the heights the consistency test reads."""
+        if self.check_heights is None:
+            return self
+        return HeightWindow(self.view_index, self.rpc, self.x0, self.y0, self.check_heights, self.confidence)
 
     def sample(self, col: np.ndarray, row: np.ndarray) -> np.ndarray:
         """Bilinear heights at image (col, row) (pixel-centre convention); NaN where invalid.
@@ -144,9 +156,12 @@ def _listed(scene, product: str, folder: str | Path | None) -> dict[str, Path]:
     return {vid: scene.product_path(product, vid) for vid in entry if vid in scene.view_ids}
 
 
-def open_height_maps(scene, heights_dir=None, confidence_dir=None, *, need_confidence: bool = False
-                     ) -> list[HeightMap]:
+def open_height_maps(scene, heights_dir=None, confidence_dir=None, *, need_confidence: bool = False,
+                     check_unrefined: bool = False) -> list[HeightMap]:
     """Find, check and scan the scene's height maps (one per view that has one).
+
+    With check_unrefined, a view's products["unrefined_heights"] (when the scene lists it and
+    the heights are the scene's own) becomes its map's check_path.
 
     Refuses: no height map at all, a map whose size differs from its view, a map with no
     valid height, and (with need_confidence) a view without its confidence map.
@@ -159,6 +174,7 @@ def open_height_maps(scene, heights_dir=None, confidence_dir=None, *, need_confi
         raise InputError("no height maps here: expected <view_id>.tif for the scene's views "
                          f"({', '.join(scene.view_ids[:5])})", heights_dir)
     confidences = _listed(scene, "confidence", confidence_dir) if (need_confidence or confidence_dir) else {}
+    checks = _listed(scene, "unrefined_heights", None) if check_unrefined and heights_dir is None else {}
     maps = []
     for index, view in enumerate(scene.views):
         if view.id not in heights:
@@ -172,8 +188,12 @@ def open_height_maps(scene, heights_dir=None, confidence_dir=None, *, need_confi
                              confidence_dir or scene.root)
         if conf is not None:
             _check_size(conf, view, "confidence map")
+        check = checks.get(view.id)
+        if check is not None:
+            _check_size(check, view, "unrefined height map")
         hmin, hmax, count = _scan(path, view.width, view.height)
         if count == 0:
             raise InputError("height map has no valid height (all nodata)", path)
-        maps.append(HeightMap(index, view.id, view.rpc, path, view.width, view.height, hmin, hmax, count, conf))
+        maps.append(HeightMap(index, view.id, view.rpc, path, view.width, view.height, hmin, hmax, count, conf,
+                              check))
     return maps

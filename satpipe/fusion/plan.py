@@ -174,7 +174,8 @@ def tile_margin(config: FuseDsmConfig) -> int:
 def plan_fusion(scene, config: FuseDsmConfig, work_dir: str | Path) -> FusionPlan:
     """Check the inputs and fix the grid and tiles of the fusion of `scene`'s height maps."""
     maps = open_height_maps(scene, config.heights_dir, config.confidence_dir,
-                            need_confidence=config.min_confidence is not None)
+                            need_confidence=config.min_confidence is not None,
+                            check_unrefined=config.check_unrefined)
     min_views = _min_views(config, len(maps))
     hmin = min(m.hmin for m in maps)
     hmax = max(m.hmax for m in maps)

@@ -3,7 +3,9 @@
 For a tile, each height map is read only in the window that can see the tile's ground
 (the tile's outline with margin, projected at every height of the maps' range). Its valid
 pixels are localized at their heights (float64), moved to the DSM CRS, and kept when they
-land in the tile (core or margin); then the confidence and consistency filters run.
+land in the tile (core or margin); then the confidence and consistency filters run (on the
+heights before refinement where the maps carry them: the refiner decides a kept pixel's
+height, not whether it is kept).
 Statistics count only the points landing in the core, so summing over tiles counts every
 point once.
 """
@@ -33,9 +35,16 @@ class TilePoints:
     view: np.ndarray  # (N,) int32, index into plan.view_ids
     core: np.ndarray  # (N,) bool, True for points in the tile's core
     stats: dict[str, int] = field(default_factory=dict)
+    #: (N, 3) x, y, z of the points at the heights the filters read (before refinement; else x, y, z)
+    check: np.ndarray | None = None
 
     def subset(self, keep: np.ndarray) -> "TilePoints":
-        return TilePoints(self.x[keep], self.y[keep], self.z[keep], self.view[keep], self.core[keep], self.stats)
+        return TilePoints(self.x[keep], self.y[keep], self.z[keep], self.view[keep], self.core[keep], self.stats,
+                          None if self.check is None else self.check[keep])
+
+    def filter_points(self) -> np.ndarray:
+        """(N, 3) the points the outlier filter tests."""
+        return np.stack([self.x, self.y, self.z], axis=1) if self.check is None else self.check
 
 
 def _windows(plan, tile: Tile) -> dict[int, object]:
@@ -81,16 +90,22 @@ def tile_points(plan, tile: Tile) -> TilePoints:
             good = conf >= plan.config.min_confidence  # NaN confidence fails
             stats["removed_confidence"] += int((core[sel] & ~good).sum())
             sel = sel[good]
+        if win.check_heights is None:
+            hc, lonc, latc = h[sel], lon[sel], lat[sel]
+        else:  # the filters read the heights before refinement: localize the pixels at those
+            hc = win.check_heights[rows_i[sel], cols_i[sel]]
+            lonc, latc = win.rpc.localization(col[sel], row[sel], hc, on_fail="nan")
         if thr.min_views > 0 and sel.size:
-            others = [w for j, w in windows.items() if j != k]
-            agree, votes = view_agreement(win.rpc, col[sel], row[sel], h[sel], lon[sel], lat[sel], others, thr)
+            others = [w.for_checks() for j, w in windows.items() if j != k]
+            agree, votes = view_agreement(win.rpc, col[sel], row[sel], hc, lonc, latc, others, thr)
             good = passes_consistency(agree, votes, thr)
             stats["removed_consistency"] += int((core[sel] & ~good).sum())
-            sel = sel[good]
+            sel, hc, lonc, latc = sel[good], hc[good], lonc[good], latc[good]
         view = np.full(sel.size, plan.maps[k].view_index, dtype=np.int32)
-        parts.append((x[sel], y[sel], h[sel], view, core[sel]))
+        xc, yc = (x[sel], y[sel]) if win.check_heights is None else plan.transformer.to_crs(lonc, latc)
+        parts.append((x[sel], y[sel], h[sel], view, core[sel], np.stack([xc, yc, hc], axis=1)))
     if not parts:
         empty = np.zeros(0)
-        return TilePoints(empty, empty, empty, np.zeros(0, np.int32), np.zeros(0, bool), stats)
-    x, y, z, view, core = (np.concatenate(p) for p in zip(*parts))
-    return TilePoints(x, y, z, view, core, stats)
+        return TilePoints(empty, empty, empty, np.zeros(0, np.int32), np.zeros(0, bool), stats, np.zeros((0, 3)))
+    x, y, z, view, core, check = (np.concatenate(p) for p in zip(*parts))
+    return TilePoints(x, y, z, view, core, stats, check)

@@ -21,14 +21,13 @@ from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
-import torch
 from rasterio.errors import RasterioIOError
 from rasterio.windows import Window
 
 from satpipe.errors import InputError, ResourceError
 from satpipe.io.raster import open_raster, read_intensity
-from satpipe.mvs.inference import ViewInput, ViewResult, infer_view, open_view_outputs, open_view_raster
-from satpipe.mvs.slope import slope_direction, slope_map
+from satpipe.mvs.inference import ViewInput, ViewResult, infer_view, open_view_raster
+from satpipe.mvs.view_strips import write_view_strips
 
 
 def write_upsampled(view: ViewInput, factor: int, path: Path, strip_rows: int = 64) -> ViewInput:
@@ -101,8 +100,6 @@ def average_passes(ref: ViewInput, first: tuple[Path, Path], fine: tuple[Path, P
     with ExitStack() as stack:
         first_h, first_c = (stack.enter_context(open_raster(p)) for p in first)
         fine_h, fine_c = (stack.enter_context(open_raster(p)) for p in fine)
-        out_h, out_c, out_s, out_d = open_view_outputs(stack, ref, out_heights, out_confidence, out_slope,
-                                                       out_slope_direction)
 
         def averaged(a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
             wide = first_h.read(1, window=Window(-2, a - 2, ref.width + 4, b - a + 4), boundless=True,
@@ -115,26 +112,8 @@ def average_passes(ref: ViewInput, first: tuple[Path, Path], fine: tuple[Path, P
             w = np.where(both, fine_weight(wide, curvature), 0.0)
             return (np.where(both, (1 - w) * h1 + w * h2, h1), np.where(both, (1 - w) * c1 + w * c2, c1))
 
-        n_valid = 0
-        for r0 in range(0, ref.height, strip_rows):
-            r1 = min(r0 + strip_rows, ref.height)
-            a, b = max(r0 - 1, 0), min(r1 + 1, ref.height)
-            heights, confidence = averaged(a, b)
-            rows = slice(r0 - a, r1 - a)
-            win = Window(0, r0, ref.width, r1 - r0)
-            out_h.write(heights[rows].astype(np.float32), 1, window=win)
-            out_c.write(confidence[rows].astype(np.float32), 1, window=win)
-            valid = np.isfinite(heights[rows])
-            n_valid += int(valid.sum())
-            if out_s is not None or out_d is not None:
-                t = torch.from_numpy(heights)[None, None]  # (1, 1, rows, w): NaN neighbours give NaN slopes
-                if out_s is not None:
-                    s = slope_map(t)[0, 0].numpy()[rows]
-                    out_s.write(np.where(valid, s, np.nan).astype(np.float32), 1, window=win)
-                if out_d is not None:
-                    d = slope_direction(torch.nan_to_num(t, nan=-1e30))[0].numpy()[rows]
-                    out_d.write(np.where(valid, d, 255).astype(np.uint8), 1, window=win)
-    return n_valid
+        return write_view_strips(ref, averaged, out_heights, out_confidence, out_slope, out_slope_direction,
+                                 strip_rows)
 
 
 def upsampled_pass(model, ref: ViewInput, sources: list[ViewInput], height_range: tuple[float, float], gsd: float,

@@ -4,13 +4,15 @@
     DIR/confidence/<id>.tif       float32 probability mass near the estimate (0..1), NaN nodata
     DIR/slope/<id>.tif            optional: slope |max(3x3) - centre| (metres)
     DIR/slope_direction/<id>.tif  optional: slope-direction codes 0..8 (255 nodata)
+    DIR/unrefined_heights/<id>.tif with `refine`: the heights before the refiner
     DIR/config.toml               the resolved InferConfig
     DIR/scene.json                written last: the input scene plus products heights/confidence
 
 Each reference view (pairs.json, else every view with all others as sources) is inferred
 tile by tile (satpipe.mvs.inference), after a coarse pass at 1/4 resolution over the whole
 height range that narrows each tile's search range (`range_prepass`), and with `upsample`
-a second pass at N times the resolution blended into the first (satpipe.mvs.upsampled_pass).
+a second pass at N times the resolution blended into the first (satpipe.mvs.upsampled_pass),
+and with `refine` the image-guided refiner sharpening the result (satpipe.mvs.refine_pass).
 Reference views are independent tasks: with `scheduler` local[:N] or tcp://HOST:PORT they
 run on Dask workers (one torch thread each, the model loaded once per worker), writing into
 `outdir` on a file system the workers share.
@@ -59,6 +61,9 @@ class InferConfig:
     #: the fine pass weighs one half where the first pass's Laplacian reaches this (GSD per
     #: pixel^2), in proportion below: the blur it corrects matters where the surface bends (0: always half)
     upsample_curvature_gsd: float = 0.05
+    #: sharpen each view's heights where its image shows the edge (satpipe.mvs.refinement)
+    refine: bool = False
+    refiner_weights: str | None = None  # default: the refiner shipped in satpipe/weights
     max_sources: int = 0  # 0: all the sources pairs.json lists
     slope_maps: bool = False
     planes: list[int] | None = None  # override the weights' plane counts
@@ -104,6 +109,8 @@ def _scene_gsd(scene: Scene, view) -> float:
 
 #: networks already loaded in this process, by (weights, overrides, device)
 _MODELS: dict[str, Any] = {}
+#: the refiner loaded in this process, by (weights, device)
+_REFINERS: dict[str, Any] = {}
 
 
 def _model_overrides(config: InferConfig) -> dict[str, Any]:
@@ -128,6 +135,17 @@ def _load_model(config: InferConfig, device):
         _MODELS.clear()
         _MODELS[key] = (fuse_batchnorm(model), info)
     return _MODELS[key]
+
+
+def _load_refiner(config: InferConfig, device):
+    """The height refiner of `config` (loaded once per process)."""
+    from satpipe.mvs.refinement import load_refiner
+
+    key = f"{config.refiner_weights}|{device}"
+    if key not in _REFINERS:
+        _REFINERS.clear()
+        _REFINERS[key] = load_refiner(config.refiner_weights, device)
+    return _REFINERS[key]
 
 
 def tile_parallelism(config: InferConfig, device) -> tuple[int, int]:
@@ -160,6 +178,7 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
 
     from satpipe.io.atomic import remove_tree
     from satpipe.mvs.inference import coarse_pass, describe, infer_view
+    from satpipe.mvs.refine_pass import refine_view
     from satpipe.mvs.train import resolve_device
     from satpipe.mvs.upsampled_pass import upsampled_pass
 
@@ -186,15 +205,19 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
                   "out_slope_direction": out / paths["slope_direction"] if "slope_direction" in paths else None}
         options = dict(tile=config.tile, overlap=config.overlap, source_margin=config.source_margin, device=device,
                        memory_limit_gib=config.memory_gib, tile_workers=workers, worker_threads=threads)
-        fine = config.upsample > 1
-        work = out / ".upsample" / task["ref"].id
+        fine, refine = config.upsample > 1, config.refine
+        work = out / ".passes" / task["ref"].id
+        final_h, final_c = out / paths["heights"], out / paths["confidence"]
         try:
-            if fine:  # the first pass goes to the work folder, the blend of both passes to the outputs
+            if fine or refine:  # earlier passes go to the work folder, the last one to the outputs
                 work.mkdir(parents=True, exist_ok=True)
-            first_out = ((work / "heights.tif", work / "confidence.tif") if fine
-                         else (out / paths["heights"], out / paths["confidence"]))
-            result = infer_view(model, task["ref"], task["sources"], task["height_range"], task["gsd"], *first_out,
-                                coarse=coarse, progress=progress, **({} if fine else slopes), **options)
+            # the heights the refiner starts from are kept (unrefined_heights: fusion's consistency test)
+            unrefined = (out / paths["unrefined_heights"], work / "unrefined_confidence.tif") if refine else None
+            first_out = ({"out_heights": work / "heights.tif", "out_confidence": work / "confidence.tif"} if fine
+                         else {"out_heights": unrefined[0], "out_confidence": unrefined[1]} if refine
+                         else {"out_heights": final_h, "out_confidence": final_c, **slopes})
+            result = infer_view(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
+                                coarse=coarse, progress=progress, **first_out, **options)
             if fine:
                 first = result
 
@@ -202,14 +225,19 @@ def _infer_task(task: dict[str, Any], progress=None) -> dict[str, Any]:
                     if progress is not None:
                         progress(first.tiles + k, first.tiles + n)
 
+                blend_out = ((*unrefined, None, None) if refine else
+                             (final_h, final_c, slopes["out_slope"], slopes["out_slope_direction"]))
                 result = upsampled_pass(model, task["ref"], task["sources"], task["height_range"], task["gsd"],
-                                        config.upsample, first, work, out / paths["heights"],
-                                        out / paths["confidence"], coarse=coarse, progress=fine_progress,
-                                        max_difference_gsd=config.upsample_max_difference_gsd,
-                                        curvature_gsd=config.upsample_curvature_gsd,
-                                        **slopes, **options)
+                                        config.upsample, first, work, blend_out[0], blend_out[1], coarse=coarse,
+                                        progress=fine_progress, max_difference_gsd=config.upsample_max_difference_gsd,
+                                        curvature_gsd=config.upsample_curvature_gsd, out_slope=blend_out[2],
+                                        out_slope_direction=blend_out[3], **options)
+            if refine:
+                refiner, _ = _load_refiner(config, device)
+                result = refine_view(refiner, task["ref"], task["gsd"], result, final_h, final_c, **slopes,
+                                     device=device)
         finally:
-            if fine:
+            if fine or refine:
                 remove_tree(work)
     return describe(result)
 
@@ -240,6 +268,7 @@ def run_infer(inputs: Sequence[str | Path], outdir: str | Path, config: InferCon
                     "(local:1 or serial if it runs out of memory)", config.scheduler)
     # refuses bad weights before anything is written; where workers infer, checked on the CPU
     _, info = _load_model(config, device if kind == "serial" else resolve_device("cpu"))
+    refiner_info = _load_refiner(config, resolve_device("cpu"))[1] if config.refine else None
     from satpipe.mvs.inference import check_matchable
 
     named = {pair.reference for pair in pairs} | {s.id for pair in pairs for s in pair.sources}
@@ -251,7 +280,8 @@ def run_infer(inputs: Sequence[str | Path], outdir: str | Path, config: InferCon
     save_config(config, out / "config.toml")
     lo, hi = scene.height_range
     views = {v.id: ViewInput(v.id, v.image, v.rpc_model(), v.width, v.height) for v in scene.views}
-    names = ["heights", "confidence"] + (["slope", "slope_direction"] if config.slope_maps else [])
+    names = (["heights", "confidence"] + (["slope", "slope_direction"] if config.slope_maps else [])
+             + (["unrefined_heights"] if config.refine else []))
     tasks = []
     for pair in pairs:
         ref = views[pair.reference]
@@ -294,7 +324,7 @@ def run_infer(inputs: Sequence[str | Path], outdir: str | Path, config: InferCon
     from satpipe.io.atomic import remove_tree
 
     remove_tree(out / ".prepass")
-    remove_tree(out / ".upsample")
+    remove_tree(out / ".passes")
     products: dict[str, dict[str, str]] = {name: {} for name in names}
     report = {}
     for task, result in zip(tasks, results):
@@ -311,6 +341,8 @@ def run_infer(inputs: Sequence[str | Path], outdir: str | Path, config: InferCon
     result_scene = dataclasses.replace(
         scene, products={**scene.products, **products},
         info={**scene.info, "infer": {"weights": str(config.weights or "default"), "weights_info": info,
+                                      "refiner": None if refiner_info is None else {
+                                          "weights": str(config.refiner_weights or "default"), "info": refiner_info},
                                       "device": str(device), "views": report}})
     save_scene(result_scene, out)
     return result_scene
