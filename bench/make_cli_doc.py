@@ -34,7 +34,7 @@ END = "<!-- make_cli_doc: end -->"
 
 #: the order of the commands in the reference, also the order --run-examples runs their examples in
 ORDER = ["synth", "synth dataset", "rpc info", "rpc convert", "crop", "adjust", "select-views", "infer", "fuse-dsm",
-         "evaluate", "run", "demo", "train"]
+         "evaluate", "run", "demo", "train", "train-refiner"]
 
 ARGUMENTS = {
     ("crop", "IMAGES"): "the images, each with its RPC in its GeoTIFF/NITF tags or in a sidecar file beside it "
@@ -52,6 +52,8 @@ ARGUMENTS = {
     ("run", "INPUTS"): "a run config (`.toml`, given first) and/or the images to crop",
     ("train", "CONFIG_FILE"): "a training config (TOML, see [model.md](model.md#training)); "
                               "not needed with `--resume`",
+    ("train-refiner", "CONFIG_FILE"): "a refiner training config (TOML, see "
+                                      "[model.md](model.md#height-refiner)); not needed with `--resume`",
     ("rpc info", "FILE"): "an image with RPC tags or a sidecar, or an RPC file in any format of "
                           "[formats.md](formats.md)",
     ("rpc convert", "SRC"): "an image or an RPC file in any readable format",
@@ -81,6 +83,8 @@ WRITES = {
             "`run-real/` with `--real`).",
     "train": "OUT/`config.toml`, `train_log.jsonl`, `metrics.jsonl`, `checkpoints/last.pt`, `weights.pt`, "
              "`summary.json` (last).",
+    "train-refiner": "OUT/`config.toml`, `train_log.jsonl`, `checkpoints/last.pt`, `weights.pt`, `summary.json` "
+                     "(last, with the validation views' MAE before and after).",
     "synth": "OUT/`images/<id>.tif` (uint16, RPC in the tags) and `.rpc`, `gt/dsm.tif` (the exact DSM), "
              "`gt/heights/<id>.tif` (the exact height of every pixel of every view), "
              "`gt/visible_views.tif` (how many views see each DSM cell, occlusions included), `config.toml`, "
@@ -101,6 +105,7 @@ SEE_ALSO = {
     "run": "[pipeline.md](pipeline.md)",
     "demo": "[pipeline.md](pipeline.md#satpipe-demo)",
     "train": "[model.md](model.md#training)",
+    "train-refiner": "[model.md](model.md#height-refiner)",
     "rpc info": "[formats.md](formats.md)",
     "rpc convert": "[formats.md](formats.md#writing)",
 }
@@ -172,6 +177,8 @@ EXAMPLES = [
             "satpipe infer adjust --pairs select-views/pairs.json --out infer"),
     Example("infer", "Every view against all others, smaller tiles, on the CPU, with slope maps.",
             "satpipe infer adjust --tile 128 --overlap 32 --device cpu --slope-maps --out infer-slopes"),
+    Example("infer", "Each height map sharpened where its image shows an edge (the height refiner).",
+            "satpipe infer adjust --refine --out infer-refined"),
     Example("fuse-dsm", "The DSM at about the GSD in the UTM zone of the scene.",
             "satpipe fuse-dsm infer --out fuse-dsm"),
     Example("fuse-dsm", "2 m cells in EPSG:32631, Gaussian aggregation, holes up to 3 cells filled, a LAZ "
@@ -217,6 +224,11 @@ EXAMPLES = [
             "satpipe train --resume --out runs/train --iterations 40"),
     Example("train", "Start it again from scratch, on the CPU.",
             "satpipe train train.toml --out runs/train --overwrite --device cpu"),
+    Example("train-refiner", "A short training of the height refiner on the infer output of a synthetic scene "
+            "(its scene.json lists the true heights).", "satpipe train-refiner refiner.toml --out runs/refiner",
+            files={"refiner.toml": 'runs = ["run-scene/infer"]\niterations = 20\nbatch = 4\n'}),
+    Example("train-refiner", "Continue it up to 40 iterations.",
+            "satpipe train-refiner --resume --out runs/refiner --iterations 40"),
 ]
 
 INFER_COMMANDS = ("infer", "run", "demo")

@@ -4,6 +4,7 @@ and the speed-up of a local Dask cluster.
     .venv/bin/python bench/pipeline.py                      # Pléiades + synthetic 256 and 512 px
     .venv/bin/python bench/pipeline.py --scaling --size 512 # serial, local:1, local:2 on one scene
     .venv/bin/python bench/pipeline.py --upsample 2         # Pléiades with and without [infer] upsample
+    .venv/bin/python bench/pipeline.py --refine             # Pléiades with and without [infer] refine
 
 Every run is a fresh `python -m satpipe.cli run` process into an empty folder (nothing
 cached); wall time is measured around it (interpreter start included), peak RSS is the
@@ -116,8 +117,8 @@ def bench_pleiades(out: Path, weights: str | None, scheduler: str) -> None:
     print("Stage peak RSS (MiB): " + ", ".join(f"{k} {v:.0f}" for k, v in stage_peaks(run_dir).items()) + "\n")
 
 
-def bench_upsample(out: Path, weights: str | None, factor: int) -> None:
-    """The Pléiades run as configured and with `[infer] upsample = factor`, side by side."""
+def bench_infer_option(out: Path, weights: str | None, option: str, value) -> None:
+    """The Pléiades run as configured and with `[infer] option = value`, side by side."""
     import tomllib
 
     import tomli_w
@@ -129,15 +130,16 @@ def bench_upsample(out: Path, weights: str | None, factor: int) -> None:
     config = tomllib.loads(base.read_text())
     config["images"] = [str((base.parent / p).resolve()) for p in config["images"]]
     config["truth"] = str((base.parent / config["truth"]).resolve())
-    config.setdefault("infer", {})["upsample"] = factor
+    config.setdefault("infer", {})[option] = value
+    setting = f"{option} = {tomli_w.dumps({'v': value})[4:].strip()}"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "pleiades_upsample.toml").write_text(tomli_w.dumps(config))
-    print(f"## Pléiades triplet, S2P's ROI: `[infer] upsample = {factor}` against the default\n")
+    (out / f"pleiades_{option}.toml").write_text(tomli_w.dumps(config))
+    print(f"## Pléiades triplet, S2P's ROI: `[infer] {setting}` against the default\n")
     print("| run | wall (s) | infer (s) | peak RSS, all processes (MB) | within 1 m of S2P (%) | median abs(Δ) (m) "
           "| completeness (%) |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     rows = []
-    for name, cfg in (("default", base), (f"upsample = {factor}", out / "pleiades_upsample.toml")):
+    for name, cfg in (("default", base), (setting, out / f"pleiades_{option}.toml")):
         run_dir = out / f"pleiades_{name.replace(' = ', '')}"
         shutil.rmtree(run_dir, ignore_errors=True)
         args = ["run", str(cfg), "--out", str(run_dir)] + (["--weights", weights] if weights else [])
@@ -225,6 +227,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="local cluster sizes")
     parser.add_argument("--upsample", type=int, default=0, metavar="N",
                         help="only the Pléiades run with and without [infer] upsample = N")
+    parser.add_argument("--refine", action="store_true",
+                        help="only the Pléiades run with and without [infer] refine = true")
     parser.add_argument("--out", default=str(REPO / "bench" / "out" / "pipeline"))
     args = parser.parse_args()
     from satpipe.mvs.weights_file import default_weights_path
@@ -244,8 +248,10 @@ def main() -> None:
     if args.scaling:
         bench_scaling(out, args.size, weights, args.workers)
         return
-    if args.upsample:
-        bench_upsample(out, weights, args.upsample)
+    if args.upsample or args.refine:
+        for option, value in (("upsample", args.upsample), ("refine", args.refine)):
+            if value:
+                bench_infer_option(out, weights, option, value)
         return
     if not args.skip_real:
         bench_pleiades(out, weights, args.scheduler)

@@ -20,9 +20,9 @@ from tests.mvs_testkit import make_rpc
 pytestmark = pytest.mark.filterwarnings("ignore::rasterio.errors.NotGeoreferencedWarning")
 
 
-def _random_refiner(seed=0) -> HeightRefiner:
+def _random_refiner(seed=0, image_input="intensity") -> HeightRefiner:
     torch.manual_seed(seed)
-    refiner = HeightRefiner()
+    refiner = HeightRefiner(RefinerConfig(image_input=image_input))
     torch.nn.init.normal_(refiner.out.weight, std=0.05)  # not the identity it starts as
     return refiner.eval()
 
@@ -65,10 +65,11 @@ def test_refined_heights_stay_within_their_neighbourhood():
     assert (out <= maximum_filter(blurred.astype(float), 5, mode="nearest") + 1e-9).all()
 
 
-def test_the_margin_covers_what_a_pixel_depends_on():
+@pytest.mark.parametrize("image_input", ["intensity", "gradient", "none"])
+def test_the_margin_covers_what_a_pixel_depends_on(image_input):
     from scipy.ndimage import gaussian_filter
 
-    refiner = _random_refiner(3)
+    refiner = _random_refiner(3, image_input)
     m = refiner.config.margin()
     n, c = 2 * m + 21, m + 10
     rng = np.random.default_rng(2)
@@ -211,3 +212,32 @@ def test_infer_with_the_refiner(tmp_path):
         assert np.isfinite(refined).sum() == np.isfinite(before).sum() or upsample == 2
         assert not np.allclose(refined, before, equal_nan=True)
         assert scene.product_path("slope", v).exists()
+
+
+def test_train_refiner_command_and_its_errors(tmp_path, capsys):
+    from satpipe.cli import main
+
+    def code(*args: str) -> int:
+        try:
+            main(list(args))
+        except SystemExit as exc:
+            return int(exc.code or 0)
+        return 0
+
+    _run_folder(tmp_path / "run", [30])
+    (tmp_path / "r.toml").write_text('runs = ["run"]\niterations = 6\nbatch = 2\npatch = 32\nthreads = 1\n'
+                                     "log_every = 3\n")
+    out = str(tmp_path / "out")
+    assert code("train-refiner", str(tmp_path / "r.toml"), "--out", out) == 0
+    assert (tmp_path / "out" / "summary.json").exists()
+    assert load_refiner(tmp_path / "out" / "weights.pt")[1]["runs"][0].endswith("/run")
+    # a second run into the same folder needs --resume or --overwrite
+    assert code("train-refiner", str(tmp_path / "r.toml"), "--out", out) != 0
+    assert "--resume" in capsys.readouterr().err
+    assert code("train-refiner", "--resume", "--out", out, "--iterations", "9") == 0
+    assert load_refiner(tmp_path / "out" / "weights.pt")[1]["iterations"] == 9
+    (tmp_path / "bad.toml").write_text("iterations = 5\n")
+    assert code("train-refiner", str(tmp_path / "bad.toml"), "--out", str(tmp_path / "bad")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "runs" in err[0]
+    assert not (tmp_path / "bad" / "weights.pt").exists()

@@ -6,9 +6,10 @@ to six pixels wide, while the reference image keeps them sharp. A small 2D netwo
 residual convolutions, about 26k parameters) reads the image and the heights around each
 pixel and moves the height, but only within the range its 5x5 neighbourhood already spans:
 it can turn a ramp into a step, never invent a height the network did not find nearby.
-Everything it reads is local (the image normalised by its 15x15 mean and spread, heights
-relative to their 9x9 mean in GSD units, the confidence), so a block refined with
-`margin()` pixels of context around it gives the values the whole image would.
+Everything it reads is local (the image normalised by its 15x15 mean and spread, or that
+image's gradient magnitude, or nothing of it: `image_input`; heights relative to their 9x9
+mean in GSD units; the confidence), so a block refined with `margin()` pixels of context
+around it gives the values the whole image would.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -42,17 +43,23 @@ class RefinerConfig:
     image_window: int = 15  # the image is normalised by its mean and spread over this window
     height_window: int = 9  # heights are read relative to their mean over this window
     clamp_window: int = 5  # a refined height stays within the min..max of this window
+    #: what it reads of the image: the normalised intensity, its gradient magnitude (edges
+    #: without their sign: bright and dark say nothing of high and low), or nothing
+    image_input: Literal["intensity", "gradient", "none"] = "intensity"
 
     def validate(self) -> None:
         if self.channels < 1 or not self.dilations or any(d < 1 for d in self.dilations):
             raise ConfigError("refiner: channels >= 1 and dilations (>= 1 each) are required")
         if any(w < 1 or w % 2 == 0 for w in (self.image_window, self.height_window, self.clamp_window)):
             raise ConfigError("refiner: image_window, height_window and clamp_window must be odd and >= 1")
+        if self.image_input not in ("intensity", "gradient", "none"):
+            raise ConfigError(f"refiner: image_input must be intensity, gradient or none, got {self.image_input!r}")
 
     def margin(self) -> int:
         """Pixels of context a refined pixel depends on, on each side."""
         convs = 2 + sum(self.dilations)  # input and output convolutions, then the dilated blocks
-        return convs + max(self.image_window, self.height_window) // 2 + self.clamp_window // 2
+        image = self.image_window // 2 + (1 if self.image_input == "gradient" else 0)
+        return convs + max(image, self.height_window // 2) + self.clamp_window // 2
 
 
 def _local_mean(x: torch.Tensor, valid: torch.Tensor, window: int) -> torch.Tensor:
@@ -71,7 +78,7 @@ class HeightRefiner(nn.Module):
         self.config = config or RefinerConfig()
         self.config.validate()
         c = self.config.channels
-        self.inp = nn.Conv2d(4, c, 3, padding=1)
+        self.inp = nn.Conv2d(3 if self.config.image_input == "none" else 4, c, 3, padding=1)
         self.blocks = nn.ModuleList(nn.Conv2d(c, c, 3, padding=d, dilation=d) for d in self.config.dilations)
         self.out = nn.Conv2d(c, 1, 3, padding=1)
         nn.init.zeros_(self.out.weight)  # starts as the identity
@@ -93,7 +100,14 @@ class HeightRefiner(nn.Module):
         around = _local_mean(h, valid, cfg.height_window)
         h_rel = torch.where(valid, (h - around) / g, 0.0).clamp(-20, 20)
         conf = torch.where(valid, torch.nan_to_num(confidence.to(torch.float64)), 0.0)
-        x = torch.cat([img_n, h_rel, conf, valid.to(torch.float64)], 1).to(self.inp.weight.dtype)  # (B, 4, H, W)
+        if cfg.image_input == "gradient":  # central differences of the normalised image (0 where unseen)
+            padded = F.pad(img_n, (1, 1, 1, 1), mode="replicate")
+            gx = padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]
+            gy = padded[..., 2:, 1:-1] - padded[..., :-2, 1:-1]
+            img_n = torch.where(seen, torch.hypot(gx, gy), 0.0)
+        channels = [h_rel, conf, valid.to(torch.float64)] if cfg.image_input == "none" else \
+            [img_n, h_rel, conf, valid.to(torch.float64)]
+        x = torch.cat(channels, 1).to(self.inp.weight.dtype)  # (B, 3 or 4, H, W)
         y = F.relu(self.inp(x))
         for block in self.blocks:
             y = F.relu(y + block(y))
