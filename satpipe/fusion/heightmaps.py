@@ -5,7 +5,7 @@ the view), heights in WGS84 ellipsoidal metres, nodata (or NaN) where there is n
 They come from the scene's products["heights"] (what `satpipe infer` writes) or from any
 folder of `<view_id>.tif`; confidences likewise from products["confidence"] or a folder.
 Where `satpipe infer` refined its heights it also lists the network's heights before the
-refiner (products["unrefined_heights"]): the consistency test may be run on those.
+refiner (products["unrefined_heights"]): fusion's filters may read those.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ class HeightMap:
     hmax: float  # largest valid height in the map
     valid: int  # number of pixels with a height
     confidence_path: Path | None = None
-    check_path: Path | None = None  # heights the consistency test reads instead (same valid pixels)
+    check_path: Path | None = None  # heights the consistency and outlier filters read instead
 
     def rpc_model(self):
         from satpipe.geometry.rpc import RPCModel
@@ -70,7 +70,7 @@ class HeightWindow:
     y0: int  # image row of heights[0, :]
     heights: np.ndarray  # (h, w) float64, NaN = no height
     confidence: np.ndarray | None = None  # (h, w) float32, NaN = none
-    check_heights: np.ndarray | None = None  # (h, w) float64: what the consistency test reads, if not heights
+    check_heights: np.ndarray | None = None  # (h, w) float64: what the filters read, if not heights
 
     def for_checks(self) -> "HeightWindow":
         """This window with the heights the consistency test reads."""

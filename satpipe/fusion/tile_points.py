@@ -69,6 +69,8 @@ def tile_points(plan, tile: Tile) -> TilePoints:
     thr = plan.thresholds
     stats = dict(valid_pixels=0, removed_confidence=0, removed_consistency=0)
     parts = []
+    checks: list[np.ndarray] = []  # (n, 3) per part: the points at the filters' heights
+    checked = any(w.check_heights is not None for w in windows.values())
     for k, win in windows.items():
         rows_i, cols_i = np.nonzero(np.isfinite(win.heights))
         if rows_i.size == 0:
@@ -102,10 +104,12 @@ def tile_points(plan, tile: Tile) -> TilePoints:
             stats["removed_consistency"] += int((core[sel] & ~good).sum())
             sel, hc, lonc, latc = sel[good], hc[good], lonc[good], latc[good]
         view = np.full(sel.size, plan.maps[k].view_index, dtype=np.int32)
-        xc, yc = (x[sel], y[sel]) if win.check_heights is None else plan.transformer.to_crs(lonc, latc)
-        parts.append((x[sel], y[sel], h[sel], view, core[sel], np.stack([xc, yc, hc], axis=1)))
+        if checked:
+            xc, yc = (x[sel], y[sel]) if win.check_heights is None else plan.transformer.to_crs(lonc, latc)
+            checks.append(np.stack([xc, yc, hc], axis=1))
+        parts.append((x[sel], y[sel], h[sel], view, core[sel]))
     if not parts:
         empty = np.zeros(0)
-        return TilePoints(empty, empty, empty, np.zeros(0, np.int32), np.zeros(0, bool), stats, np.zeros((0, 3)))
-    x, y, z, view, core, check = (np.concatenate(p) for p in zip(*parts))
-    return TilePoints(x, y, z, view, core, stats, check)
+        return TilePoints(empty, empty, empty, np.zeros(0, np.int32), np.zeros(0, bool), stats)
+    x, y, z, view, core = (np.concatenate(p) for p in zip(*parts))
+    return TilePoints(x, y, z, view, core, stats, np.concatenate(checks) if checked else None)

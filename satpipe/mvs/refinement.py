@@ -3,7 +3,7 @@
 TS-SatMVSNet's heights are the surface blurred by about two pixels (costs are matched over
 feature windows and smoothed by 3D U-Nets): roof edges and cliff tops spread into ramps four
 to six pixels wide, while the reference image keeps them sharp. A small 2D network (dilated
-residual convolutions, about 26k parameters) reads the image and the heights around each
+residual convolutions, about 27k parameters) reads the image and the heights around each
 pixel and moves the height, but only within the range its 5x5 neighbourhood already spans:
 it can turn a ramp into a step, never invent a height the network did not find nearby.
 Everything it reads is local (the image normalised by its 15x15 mean and spread, or that
