@@ -152,12 +152,9 @@ def load_refiner(path: str | os.PathLike | None = None,
     path = Path(path) if path is not None else default_refiner_path()
     if not path.exists():
         raise InputError("refiner weights file not found", path)
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a bad pickle
-        raise InputError(f"not a readable weights file ({type(exc).__name__}: {str(exc)[:120]})", path) from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise InputError("not a satpipe height-refiner weights file (format tag missing)", path)
+    from satpipe.mvs.weights_file import read_payload
+
+    payload = read_payload(path, FORMAT, "height-refiner")
     try:
         refiner = HeightRefiner(from_dict(RefinerConfig, payload.get("config") or {}))
         refiner.load_state_dict(payload["state_dict"], strict=True)

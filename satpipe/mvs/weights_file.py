@@ -55,12 +55,17 @@ def read_weights(path: str | os.PathLike) -> dict[str, Any]:
             raise InputError("the package's default weights are missing (reinstall satpipe or pass --weights)",
                              path)
         raise InputError("weights file not found", path)
+    return read_payload(path, FORMAT, "TS-SatMVSNet")
+
+
+def read_payload(path: Path, fmt: str, kind: str) -> dict[str, Any]:
+    """The torch pickle of plain data at `path`, refused unless its "format" is `fmt`."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a bad pickle
         raise InputError(f"not a readable weights file ({type(exc).__name__}: {str(exc)[:120]})", path) from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise InputError("not a satpipe TS-SatMVSNet weights file (format tag missing)", path)
+    if not isinstance(payload, dict) or payload.get("format") != fmt:
+        raise InputError(f"not a satpipe {kind} weights file (format tag missing)", path)
     return payload
 
 

@@ -46,6 +46,40 @@ def load_train_config(path: str | Path | None, overrides: dict[str, Any] | None 
     return _absolute_paths(config, base)
 
 
+def resolve_run_config(out: Path, config, config_cls, *, resume: bool, overwrite: bool, logs: tuple[str, ...]):
+    """The config a training run into `out` uses, the folder made ready for it.
+
+    With `resume`: the folder's own config.toml, whose `iterations` and `device` alone a given
+    config may change. Else a fresh run: refused where a run already is (unless `overwrite`,
+    which clears its logs and checkpoints).
+    """
+    if resume:
+        saved_path = out / "config.toml"
+        if not saved_path.exists():
+            raise InputError("cannot resume: no config.toml in the run folder", out)
+        saved = load_config(config_cls, saved_path)
+        if config is not None:
+            a, b = to_dict(saved), to_dict(config)
+            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in ("iterations", "device"))
+            if diff:
+                raise ConfigError(f"the config differs from the run's saved config in {', '.join(diff)} "
+                                  "(only 'iterations' and 'device' may change on --resume)")
+            saved = dataclasses.replace(saved, iterations=config.iterations, device=config.device)
+        (out / SUMMARY).unlink(missing_ok=True)
+        return saved
+    config = config or config_cls()
+    config.validate()
+    if (out / "checkpoints" / "last.pt").exists() and not overwrite:
+        raise OutputExistsError("already holds a training run (use --resume to continue it, or --overwrite)", out)
+    prepare_output_dir(out, overwrite=overwrite, marker=SUMMARY)
+    if overwrite:
+        for name in logs:
+            (out / name).unlink(missing_ok=True)
+        for p in (out / "checkpoints").glob("*.pt"):
+            p.unlink()
+    return config
+
+
 def run_train(inputs: Sequence[str | Path] | None, outdir: str | Path, config=None, *,
               resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
     """Train with `config` (a TrainConfig) into `outdir`; returns the run summary.
@@ -59,35 +93,8 @@ def run_train(inputs: Sequence[str | Path] | None, outdir: str | Path, config=No
     if inputs:
         raise ConfigError("train takes its data from the config (data.whu_tlc, data.scenes), not from inputs")
     out = Path(outdir)
-    if resume:
-        saved_path = out / "config.toml"
-        if not saved_path.exists():
-            raise InputError("cannot resume: no config.toml in the run folder", out)
-        saved = load_config(TrainConfig, saved_path)
-        if config is not None:
-            a, b = to_dict(saved), to_dict(config)
-            for key in ("iterations", "device"):
-                a.pop(key, None)
-                b.pop(key, None)
-            if a != b:
-                diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-                raise ConfigError(f"the config differs from the run's saved config in {', '.join(diff)} "
-                                  "(only 'iterations' and 'device' may change on --resume)")
-            saved = dataclasses.replace(saved, iterations=config.iterations, device=config.device)
-        config = saved
-        (out / SUMMARY).unlink(missing_ok=True)
-    else:
-        config = config or TrainConfig()
-        config.validate()
-        if (out / "checkpoints" / "last.pt").exists() and not overwrite:
-            raise OutputExistsError("already holds a training run (use --resume to continue it, or --overwrite)",
-                                    out)
-        prepare_output_dir(out, overwrite=overwrite, marker=SUMMARY)
-        if overwrite:
-            for name in ("train_log.jsonl", "metrics.jsonl"):
-                (out / name).unlink(missing_ok=True)
-            for p in (out / "checkpoints").glob("*.pt"):
-                p.unlink()
+    config = resolve_run_config(out, config, TrainConfig, resume=resume, overwrite=overwrite,
+                                logs=("train_log.jsonl", "metrics.jsonl"))
     config.validate()
     save_config(config, out / "config.toml")
     result = train(config, out, resume=resume)

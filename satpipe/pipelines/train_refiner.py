@@ -13,11 +13,9 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from satpipe.config import load_config, save_config, to_dict
-from satpipe.errors import ConfigError, InputError, OutputExistsError
-from satpipe.io.atomic import prepare_output_dir, write_json
-
-SUMMARY = "summary.json"
+from satpipe.config import load_config, save_config
+from satpipe.io.atomic import write_json
+from satpipe.pipelines.train import SUMMARY, resolve_run_config
 
 
 def load_refiner_train_config(path: str | Path, overrides: dict[str, Any] | None = None):
@@ -41,28 +39,8 @@ def run_train_refiner(outdir: str | Path, config=None, *, resume: bool = False,
     from satpipe.mvs.refiner_training import RefinerTrainConfig, train_refiner
 
     out = Path(outdir)
-    if resume:
-        if not (out / "config.toml").exists():
-            raise InputError("cannot resume: no config.toml in the run folder", out)
-        saved = load_config(RefinerTrainConfig, out / "config.toml")
-        if config is not None:
-            a, b = to_dict(saved), to_dict(config)
-            changed = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in ("iterations", "device"))
-            if changed:
-                raise ConfigError(f"the config differs from the run's saved config in {', '.join(changed)} "
-                                  "(only 'iterations' and 'device' may change on --resume)")
-            saved = dataclasses.replace(saved, iterations=config.iterations, device=config.device)
-        config = saved
-        (out / SUMMARY).unlink(missing_ok=True)
-    else:
-        config = config or RefinerTrainConfig()
-        config.validate()
-        if (out / "checkpoints" / "last.pt").exists() and not overwrite:
-            raise OutputExistsError("already holds a training run (use --resume to continue it, or --overwrite)",
-                                    out)
-        prepare_output_dir(out, overwrite=overwrite, marker=SUMMARY)
-        (out / "train_log.jsonl").unlink(missing_ok=True)
-        (out / "checkpoints" / "last.pt").unlink(missing_ok=True)
+    config = resolve_run_config(out, config, RefinerTrainConfig, resume=resume, overwrite=overwrite,
+                                logs=("train_log.jsonl",))
     config.validate()
     save_config(config, out / "config.toml")
     result = train_refiner(config, out, resume=resume)
