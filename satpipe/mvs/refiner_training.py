@@ -12,7 +12,6 @@ depends only on the seed and the iteration, so a resumed run is the run uninterr
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -24,8 +23,7 @@ import numpy as np
 import torch
 
 from satpipe.errors import ConfigError, InputError
-from satpipe.io.atomic import atomic_path
-from satpipe.mvs.refinement import HeightRefiner, RefinerConfig
+from satpipe.mvs.refinement import HeightRefiner, RefinerConfig, refine_block
 
 log = logging.getLogger(__name__)
 
@@ -70,19 +68,9 @@ class ViewMaps:
     name: str
 
 
-def _read(path: Path) -> np.ndarray:
-    from satpipe.io.raster import open_raster
-
-    with open_raster(path) as ds:
-        a = ds.read(1).astype(np.float32)
-        if ds.nodata is not None and not math.isnan(ds.nodata):
-            a[a == ds.nodata] = np.nan
-    return a
-
-
 def load_run(folder: str | Path) -> list[ViewMaps]:
     """Every view of an infer output folder that has inferred and true heights."""
-    from satpipe.io.raster import open_raster, read_intensity
+    from satpipe.io.raster import open_raster, read_intensity, read_nodata_masked
     from satpipe.io.scene import load_scene
     from satpipe.pipelines.infer import _scene_gsd
 
@@ -96,9 +84,9 @@ def load_run(folder: str | Path) -> list[ViewMaps]:
         with open_raster(view.image) as ds:
             values, valid = read_intensity(ds)
         image = np.where(valid, values, np.nan).astype(np.float32)
-        maps.append(ViewMaps(image, _read(scene.product_path("heights", view.id)),
-                             _read(scene.product_path("confidence", view.id)),
-                             _read(scene.product_path("gt_heights", view.id)), _scene_gsd(scene, view),
+        maps.append(ViewMaps(image, read_nodata_masked(scene.product_path("heights", view.id)),
+                             read_nodata_masked(scene.product_path("confidence", view.id)),
+                             read_nodata_masked(scene.product_path("gt_heights", view.id)), _scene_gsd(scene, view),
                              "/".join([*Path(folder).resolve().parts[-2:], view.id])))
     if not maps:
         raise InputError("no view with both inferred and true heights", folder)
@@ -136,8 +124,6 @@ def loss_on(refined: torch.Tensor, batch: dict[str, torch.Tensor], max_error_gsd
 @torch.no_grad()
 def validate_views(refiner: HeightRefiner, maps: list[ViewMaps], device: torch.device) -> dict[str, Any]:
     """Per-view MAE (metres) before and after refinement, over the pixels with both heights."""
-    from satpipe.mvs.refinement import refine_block
-
     refiner.eval()
     views, before, after, count = {}, 0.0, 0.0, 0
     for m in maps:
@@ -150,11 +136,6 @@ def validate_views(refiner: HeightRefiner, maps: list[ViewMaps], device: torch.d
     return {"mae_before": before / max(count, 1), "mae_after": after / max(count, 1), "views": views}
 
 
-def _save(path: Path, state: dict[str, Any]) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
-
-
 def train_refiner(config: RefinerTrainConfig, rundir: str | Path, *, resume: bool = False,
                   on_log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Train (or resume) into `rundir`; returns the summary (validation before/after, wall time).
@@ -162,7 +143,7 @@ def train_refiner(config: RefinerTrainConfig, rundir: str | Path, *, resume: boo
     SIGINT or SIGTERM saves a checkpoint and raises KeyboardInterrupt (continue with `resume`).
     on_log(record) is called with every logged record.
     """
-    from satpipe.mvs.train import _StopFlag, resolve_device
+    from satpipe.mvs.train import _append_jsonl, _save_checkpoint, _StopFlag, resolve_device
 
     rundir = Path(rundir)
     (rundir / "checkpoints").mkdir(parents=True, exist_ok=True)
@@ -188,7 +169,7 @@ def train_refiner(config: RefinerTrainConfig, rundir: str | Path, *, resume: boo
     t0 = time.time()
 
     def checkpoint() -> None:
-        _save(last, {"refiner": refiner.state_dict(), "optimizer": optimizer.state_dict(), "iteration": iteration,
+        _save_checkpoint(last, {"refiner": refiner.state_dict(), "optimizer": optimizer.state_dict(), "iteration": iteration,
                      "wall_s": wall_before + time.time() - t0})
 
     losses: list[float] = []
@@ -210,8 +191,7 @@ def train_refiner(config: RefinerTrainConfig, rundir: str | Path, *, resume: boo
             if iteration % config.log_every == 0 or iteration == config.iterations:
                 record = {"iteration": iteration, "loss": float(np.mean(losses)),
                           "it_per_s": len(losses) / max(time.time() - t_window, 1e-9)}
-                with open(rundir / "train_log.jsonl", "a", encoding="utf-8") as f:
-                    f.write(json.dumps(record) + "\n")
+                _append_jsonl(rundir / "train_log.jsonl", record)
                 log.info("refiner iteration %d loss %.4f", iteration, record["loss"])
                 if on_log is not None:
                     on_log(record)

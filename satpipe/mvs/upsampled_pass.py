@@ -11,8 +11,9 @@ outliers on weak texture would otherwise make the views disagree), and its first
 height alone elsewhere (confidence likewise). The blur matters only where the surface bends
 (its error is about sigma^2 / 2 times the Laplacian, sigma ~ 2 px), and on smooth slopes the
 fine pass's noise would outweigh it, so the fine pass's weight is one half where the first
-pass's Laplacian (of its 3x3 mean) reaches `curvature` and falls in proportion below it. Memory stays at a few strips of rows: the
-upsampled images are written in strips, and the averaging reads both height maps in strips.
+pass's Laplacian (of its 3x3 mean) reaches `curvature` and falls in proportion below it.
+Memory stays at a few strips of rows: the upsampled images are written in strips, and the
+averaging reads both height maps in strips.
 """
 
 from __future__ import annotations
